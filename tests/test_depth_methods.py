@@ -13,12 +13,7 @@ import numpy as np
 import pytest
 
 from monodist.camera import Intrinsics
-from monodist.depth.dataset import (
-    drive_folds,
-    is_holdout,
-    kitti_frame_size,
-    load_kitti_boxes,
-)
+from monodist.depth.dataset import drive_folds, is_holdout, load_kitti_boxes
 from monodist.depth.features import (
     CLASSES,
     FEATURE_NAMES,
@@ -37,6 +32,7 @@ from monodist.depth.ground import GroundDistance, ground
 from monodist.depth.learned import LearnedDistance, default_model_path
 from monodist.detections import Detections
 from monodist.errors import MonodistError
+from monodist.kitti import kitti_frame_size
 
 DATA = Path(__file__).parent / "data" / "depth"
 KITTI = Intrinsics(721.5377, 721.5377, 609.5593, 172.854)

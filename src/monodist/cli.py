@@ -49,6 +49,7 @@ class Device(StrEnum):
 
 # One member per registered distance method (monodist.distance), so --help lists them.
 DistanceName = Enum("DistanceName", {name: name for name in available_methods()}, type=str)
+DistanceOpt = Annotated[DistanceName, typer.Option(help="How distances are estimated from boxes.")]
 
 # ---------------------------------------------------------------------------------------------
 # Shared options, declared once.
@@ -74,6 +75,15 @@ NamesOpt = Annotated[
     typer.Option(
         help="Class names, one per line: overrides the model's (needed for a plain YOLOv7 ONNX).",
         dir_okay=False,
+        show_default=False,
+    ),
+]
+CameraHeightOpt = Annotated[
+    float | None,
+    typer.Option(
+        min=0.01,
+        help="Camera height above the road in metres, for the ground and fused methods. "
+        "Default: KITTI's 1.65.",
         show_default=False,
     ),
 ]
@@ -208,9 +218,8 @@ def detect(
         str | None,
         typer.Option(help="Keep only these classes, comma separated: car,van,truck."),
     ] = None,
-    distance: Annotated[
-        DistanceName, typer.Option(help="How distances are estimated from boxes.")
-    ] = DistanceName("pinhole"),  # type: ignore[assignment]
+    distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
+    camera_height: CameraHeightOpt = None,
     device: DeviceOpt = Device.cpu,
     threads: ThreadsOpt = None,
     out: Annotated[Path, typer.Option(help="Run folder for all outputs.")] = Path("runs/detect"),
@@ -257,7 +266,7 @@ def detect(
         if not fps > 0:
             raise MonodistError(f"--fps must be a positive number, got {fps:g}")
         calibration = CalibrationSource.from_options(calib, camera, fx, fy, cx, cy, hfov)
-        method = get_method(distance.value)
+        method = get_method(distance.value, camera_height)
         # Sinks write nothing until the first frame is done; VideoSink checks for PyAV now.
         sinks: list[Sink] = [CsvSink(out / "detections.csv")]
         if not no_frames:
@@ -290,6 +299,134 @@ def detect(
         if not quiet or summary.interrupted:
             typer.echo(summary.line())
         raise typer.Exit(summary.exit_code)
+
+
+# ---------------------------------------------------------------------------------------------
+# eval
+
+
+def _kitti_classes(value: str | None) -> tuple[str, ...]:
+    from monodist.kitti import DEFAULT_CLASSES
+
+    names = _split_classes(value)
+    if names is None:
+        return DEFAULT_CLASSES
+    by_lower = {c.lower(): c for c in DEFAULT_CLASSES}
+    unknown = [n for n in names if n.lower() not in by_lower]
+    if unknown:
+        raise MonodistError(
+            f"--classes: unknown {', '.join(unknown)}; KITTI classes: {', '.join(DEFAULT_CLASSES)}"
+        )
+    return tuple(dict.fromkeys(by_lower[n.lower()] for n in names))
+
+
+@app.command("eval")
+def eval_(
+    ctx: typer.Context,
+    data: Annotated[
+        Path,
+        typer.Option(
+            help="KITTI object (image_2/, label_2/, calib/) or tracking (image_02/<seq>/, "
+            "label_02/<seq>.txt, calib/<seq>.txt) folder.",
+            show_default=False,
+        ),
+    ],
+    model: Annotated[
+        Path | None,
+        typer.Option(
+            help="ONNX detector to evaluate. Default: the shipped model.",
+            dir_okay=False,
+            show_default=False,
+        ),
+    ] = None,
+    gt_boxes: Annotated[
+        bool,
+        typer.Option(
+            "--gt-boxes",
+            help="No detector: run the distance methods on the labelled boxes (no images needed).",
+        ),
+    ] = False,
+    distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
+    camera_height: CameraHeightOpt = None,
+    classes: Annotated[
+        str | None,
+        typer.Option(help="KITTI classes to evaluate, comma separated. Default: all five."),
+    ] = None,
+    max_depth: Annotated[
+        float, typer.Option(help="Score objects with 0 < z <= this depth (m).")
+    ] = 80.0,
+    conf: Annotated[
+        float,
+        typer.Option(
+            min=0.0, max=1.0, help="Score threshold of the detections whose distances are scored."
+        ),
+    ] = 0.25,
+    imgsz: Annotated[
+        int | None,
+        typer.Option(min=32, help="Long side of the network input. Default: the model's."),
+    ] = None,
+    threads: ThreadsOpt = None,
+    json_path: Annotated[
+        Path | None,
+        typer.Option("--json", help="Write the metrics as JSON.", dir_okay=False),
+    ] = None,
+    plots: Annotated[
+        Path | None,
+        typer.Option(help="Write PNG plots into this folder (needs matplotlib).", file_okay=False),
+    ] = None,
+    quiet: QuietOpt = False,
+    debug: DebugOpt = False,
+) -> None:
+    """Measure detection AP and distance accuracy on labelled KITTI frames.
+
+    Prints the tables (also in the paper's Table 1 / Table 2 form, as markdown).
+    Exit status: 0 done, 2 bad input.
+    """
+    debug = _debug(ctx, debug)
+    with _user_errors(debug), _cli_logging(debug):
+        from monodist.evaluate import EvalConfig, evaluate
+        from monodist.report import full_report
+
+        if gt_boxes and model is not None:
+            raise MonodistError("--gt-boxes runs no detector: leave out --model")
+        config = EvalConfig(
+            data=data,
+            model=None if gt_boxes else _model_path(model),
+            gt_boxes=gt_boxes,
+            distance=distance.value,
+            classes=_kitti_classes(classes),
+            max_depth_m=max_depth,
+            camera_height_m=camera_height,
+            conf=conf,
+            imgsz=imgsz,
+            threads=threads,
+        )
+        result = evaluate(config, progress=None if quiet else _frame_bar)
+        if json_path is not None:
+            _write_json(json_path, result.to_json())
+        if plots is not None:
+            from monodist.plots import write_plots
+
+            write_plots(result, plots)
+        if not quiet:
+            typer.echo(full_report(result))
+
+
+def _frame_bar(frames: Sequence) -> Iterator:
+    from tqdm import tqdm
+
+    return iter(tqdm(frames, desc="eval", unit="frame", file=sys.stderr, leave=False))
+
+
+def _write_json(path: Path, report: dict) -> None:
+    import json
+
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+        tmp.replace(path)  # never a half-written report under the real name
+    except OSError as error:
+        raise MonodistError(f"cannot write the JSON report ({error})", path=path) from None
 
 
 # ---------------------------------------------------------------------------------------------

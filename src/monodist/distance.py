@@ -155,10 +155,20 @@ def available_methods() -> tuple[str, ...]:
     return tuple(_METHODS)
 
 
-def get_method(name: str) -> DistanceMethod:
-    """The distance method called `name`; MonodistError listing the known ones otherwise."""
+def get_method(name: str, camera_height_m: float | None = None) -> DistanceMethod:
+    """The distance method called `name`; MonodistError listing the known ones otherwise.
+
+    `camera_height_m` (the camera above the road) reaches the methods that use it, ground and
+    fused; None keeps KITTI's 1.65 m. pinhole and learned do not depend on it (learned was
+    trained at KITTI's height: see docs/distance-methods.md for what another height does).
+    """
     if name not in _METHODS:
         known = ", ".join(_METHODS)
         raise MonodistError(f"unknown distance method {name!r}; known: {known}")
-    module, _, function = _METHODS[name].partition(":")
-    return getattr(importlib.import_module(module), function)
+    if camera_height_m is not None and not (np.isfinite(camera_height_m) and camera_height_m > 0):
+        raise MonodistError(f"camera height must be a positive number of metres: {camera_height_m}")
+    module_name, _, function = _METHODS[name].partition(":")
+    module = importlib.import_module(module_name)
+    if camera_height_m is not None and hasattr(module, "at_camera_height"):
+        return module.at_camera_height(camera_height_m)
+    return getattr(module, function)

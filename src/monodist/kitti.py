@@ -34,6 +34,17 @@ LAYOUT = "KITTI object layout: image_2/<id>.png, label_2/<id>.txt, calib/<id>.tx
 # labels made on a slightly different crop, but not a label file of another image size.
 BOX_TOLERANCE_PX = 4.0
 
+# P2 fx (px, 1 decimal) of each KITTI recording date -> image (width, height), for label folders
+# without images (KITTI uses one camera calibration and one image size per date). Sizes of the
+# KITTI object images at hand (1242x375, 1224x370, 1238x374); 2011_10_03's 1241x376 from the
+# largest label coordinates of that date (x2 <= 1240, y2 <= 375, labels clip at W-1 / H-1).
+KITTI_FRAME_SIZES: dict[float, tuple[int, int]] = {
+    721.5: (1242, 375),  # 2011_09_26
+    707.0: (1224, 370),  # 2011_09_28
+    718.3: (1238, 374),  # 2011_09_29
+    718.9: (1241, 376),  # 2011_10_03
+}
+
 _FIELDS = ("type", "truncated", "occluded", "alpha", "x1", "y1", "x2", "y2", "h", "w", "l", "x",
            "y", "z", "rotation_y", "score")  # fmt: skip
 
@@ -248,3 +259,168 @@ def boxes_from_objects(
         class_id=np.array([cls for _, cls in targets], np.int64),
         ignore_xyxy=np.array(ignored, np.float32).reshape(-1, 4),
     )
+
+
+def kitti_frame_size(fx: float, cx: float, cy: float) -> tuple[int, int]:
+    """(width, height) of KITTI images taken with P2 focal length fx; (2 cx, 2 cy) if unknown."""
+    size = KITTI_FRAME_SIZES.get(round(fx, 1))
+    return size if size is not None else (round(2 * cx), round(2 * cy))
+
+
+# ---------------------------------------------------------------------------------------------
+# Labelled frames of either KITTI layout, for evaluation: object (label_2/<id>.txt, one file per
+# frame) and tracking (label_02/<seq>.txt, one line per object per frame, frame and track id
+# first). Images are optional: distance evaluation on ground-truth boxes needs labels and calib.
+
+TRACKING_LAYOUT = (
+    "KITTI tracking layout: image_02/<seq>/<frame>.png, label_02/<seq>.txt, calib/<seq>.txt"
+)
+
+
+@dataclass(frozen=True)
+class LabelledFrame:
+    """One labelled frame: `key` names it in reports ("000001", or "0003/000012" for tracking);
+    `track_ids` (tracking only) is parallel to `objects`; `image` is None when absent."""
+
+    key: str
+    objects: list[KittiObject]
+    calib: Path
+    image: Path | None
+    track_ids: tuple[int, ...] | None = None
+
+
+def find_layout(root: str | Path) -> str:
+    """ "object" or "tracking", from the label folder present; MonodistError for anything else."""
+    root = Path(root)
+    if not root.is_dir():
+        raise MonodistError("data folder not found", path=root)
+    if (root / "label_2").is_dir():
+        return "object"
+    if (root / "label_02").is_dir():
+        return "tracking"
+    hint = next(
+        (f"; did you mean {root / sub}?" for sub in ("training", "object/training")
+         if (root / sub / "label_2").is_dir() or (root / sub / "label_02").is_dir()),
+        "",
+    )  # fmt: skip
+    raise MonodistError(
+        f"neither KITTI object (label_2/) nor tracking (label_02/) layout{hint}", path=root
+    )
+
+
+def read_tracking_labels(path: str | Path) -> dict[int, list[tuple[int, KittiObject]]]:
+    """frame -> [(track id, object)] of a KITTI tracking label file (17 fields, 18 with score)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise MonodistError(f"cannot read label file ({error})", path=path) from None
+    frames: dict[int, list[tuple[int, KittiObject]]] = {}
+    for line_no, line in enumerate(text.splitlines(), start=1):
+        tokens = line.split()
+        if not tokens:
+            continue
+        if len(tokens) not in (17, 18):
+            raise MonodistError(
+                f"line {line_no} has {len(tokens)} fields; a KITTI tracking label line has 17 "
+                "(frame track_id type truncated occluded alpha x1 y1 x2 y2 h w l x y z "
+                "rotation_y), 18 with a score",
+                path=path,
+            )
+        try:
+            frame, track = int(tokens[0]), int(tokens[1])
+        except ValueError:
+            raise MonodistError(
+                f"line {line_no}: frame and track_id must be integers, got {tokens[:2]}", path=path
+            ) from None
+        if frame < 0:
+            raise MonodistError(f"line {line_no}: negative frame number {frame}", path=path)
+        obj = parse_label_line(" ".join(tokens[2:]), path, line_no)
+        frames.setdefault(frame, []).append((track, obj))
+    return frames
+
+
+def labelled_frames(root: str | Path, need_images: bool = False) -> list[LabelledFrame]:
+    """Every labelled frame of a KITTI object or tracking folder, in a stable order.
+
+    Each label needs its calib file (object: calib/<id>.txt, tracking: calib/<seq>.txt). With
+    `need_images` every frame needs its image too; otherwise `image` is filled where one exists.
+    A frame with no objects is a frame like any other (an empty object label file; a tracking
+    frame between labelled ones or with an image). All problems are MonodistErrors.
+    """
+    root = Path(root)
+    layout = find_layout(root)
+    frames = _object_frames(root) if layout == "object" else _tracking_frames(root)
+    if not frames:
+        folder = root / ("label_2" if layout == "object" else "label_02")
+        raise MonodistError("holds no .txt label files", path=folder)
+    if need_images:
+        missing = [f for f in frames if f.image is None]
+        if missing:
+            where = "image_2/<id>" if layout == "object" else "image_02/<seq>/<frame>"
+            raise MonodistError(
+                f"{len(missing)} of {len(frames)} labelled frames have no image ({where}.png); "
+                f"first: {missing[0].key}",
+                path=root,
+            )
+    return frames
+
+
+def _label_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.glob("*.txt") if not p.name.startswith("."))
+
+
+def _calib_for(root: Path, label: Path) -> Path:
+    calib = root / "calib" / label.name
+    if not calib.is_file():
+        raise MonodistError(f"label has no calib file ({calib} not found)", path=label)
+    return calib
+
+
+def _image_in(folder: Path, stem: str) -> Path | None:
+    for suffix in IMAGE_SUFFIXES:
+        path = folder / f"{stem}{suffix}"
+        if path.is_file():
+            return path
+    return None
+
+
+def _object_frames(root: Path) -> list[LabelledFrame]:
+    return [
+        LabelledFrame(
+            key=label.stem,
+            objects=read_labels(label),
+            calib=_calib_for(root, label),
+            image=_image_in(root / "image_2", label.stem),
+        )
+        for label in _label_files(root / "label_2")
+    ]
+
+
+def _tracking_frames(root: Path) -> list[LabelledFrame]:
+    frames = []
+    for label in _label_files(root / "label_02"):
+        seq = label.stem
+        calib = _calib_for(root, label)
+        by_frame = read_tracking_labels(label)
+        image_dir = root / "image_02" / seq
+        numbers = set(by_frame)
+        if image_dir.is_dir():
+            numbers |= {
+                int(p.stem) for p in image_dir.iterdir()
+                if p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isdigit()
+            }  # fmt: skip
+        elif numbers:
+            numbers |= set(range(max(numbers) + 1))  # unlabelled frames in between are empty
+        for number in sorted(numbers):
+            rows = by_frame.get(number, [])
+            frames.append(
+                LabelledFrame(
+                    key=f"{seq}/{number:06d}",
+                    objects=[obj for _, obj in rows],
+                    calib=calib,
+                    image=_image_in(image_dir, f"{number:06d}"),
+                    track_ids=tuple(track for track, _ in rows),
+                )
+            )
+    return frames

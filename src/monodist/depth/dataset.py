@@ -26,16 +26,7 @@ import numpy as np
 
 from monodist.depth.features import class_index
 from monodist.errors import MonodistError
-
-# P2 fx (px, 1 decimal) of each KITTI recording date -> image (width, height). Sizes of the KITTI
-# object images at hand (1242x375, 1224x370, 1238x374); 2011_10_03's 1241x376 from the largest
-# label coordinates of that date (x2 <= 1240, y2 <= 375, labels clip at W-1 / H-1).
-KITTI_FRAME_SIZES: dict[float, tuple[int, int]] = {
-    721.5: (1242, 375),  # 2011_09_26
-    707.0: (1224, 370),  # 2011_09_28
-    718.3: (1238, 374),  # 2011_09_29
-    718.9: (1241, 376),  # 2011_10_03
-}
+from monodist.kitti import kitti_frame_size
 
 # KITTI tracking training sequence -> raw recording drive, found by matching the 3D boxes of
 # tracking frames to those of object frames (whose drives `frame_to_drive.csv` gives); every
@@ -178,12 +169,6 @@ def project_boxes(b: LabelBoxes) -> tuple[np.ndarray, np.ndarray]:
 def replace_boxes(b: LabelBoxes, **changes: np.ndarray) -> LabelBoxes:
     """A copy of `b` with some fields replaced (e.g. moved 3D boxes before `project_boxes`)."""
     return LabelBoxes(**({f.name: getattr(b, f.name) for f in fields(b)} | changes))
-
-
-def kitti_frame_size(fx: float, cx: float, cy: float) -> tuple[int, int]:
-    """(width, height) of KITTI images taken with P2 focal length fx; (2 cx, 2 cy) if unknown."""
-    size = KITTI_FRAME_SIZES.get(round(fx, 1))
-    return size if size is not None else (round(2 * cx), round(2 * cy))
 
 
 def read_p2(path: Path) -> np.ndarray:

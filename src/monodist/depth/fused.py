@@ -28,7 +28,7 @@ import numpy as np
 
 from monodist.depth.features import CLASSES, border_cuts, class_indices
 from monodist.depth.ground import GroundDistance
-from monodist.depth.learned import LearnedDistance
+from monodist.depth.learned import LearnedDistance, default_learned
 from monodist.depth.result import with_depth
 from monodist.detections import Detections
 from monodist.distance import KITTI_HEIGHTS
@@ -190,3 +190,8 @@ def default_fused() -> FusedDistance:
 def fused(dets: Detections, intrinsics: Intrinsics, frame_wh: tuple[int, int]) -> Detections:
     """DistanceMethod: `default_fused()(dets, intrinsics, frame_wh)`."""
     return default_fused()(dets, intrinsics, frame_wh)
+
+
+def at_camera_height(camera_height_m: float) -> FusedDistance:
+    """The shipped fusion with a flat-ground cue for a camera `camera_height_m` above the road."""
+    return FusedDistance(default_learned(), GroundDistance(camera_height_m=camera_height_m))

@@ -81,3 +81,8 @@ class GroundDistance:
 def ground(dets: Detections, intrinsics: Intrinsics, frame_wh: tuple[int, int]) -> Detections:
     """GroundDistance with KITTI defaults (camera 1.65 m above a flat road, level)."""
     return GroundDistance()(dets, intrinsics, frame_wh)
+
+
+def at_camera_height(camera_height_m: float) -> GroundDistance:
+    """The ground method for a camera `camera_height_m` above the road (other defaults kept)."""
+    return GroundDistance(camera_height_m=camera_height_m)

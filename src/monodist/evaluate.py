@@ -1,0 +1,325 @@
+"""`monodist eval`: detection AP and distance accuracy on labelled KITTI frames.
+
+Two modes. With ground-truth boxes (`gt_boxes`) the labelled 2D boxes and classes go straight to
+the distance methods: it measures the distance step alone, and needs only labels and calib files.
+With a model, the detector runs on the images; AP is computed per class at IoU 0.5 and 0.7, and
+the distance metrics are computed on the detections matched to a labelled box (IoU >= 0.5), so a
+missed car is missing from the distance figures rather than counted as an error.
+
+AP rules (monodist.ap): all-point interpolation over every labelled box (no KITTI difficulty
+levels, no minimum height); DontCare regions are ignored; as in the KITTI devkit, a Van is neither
+a miss nor a false positive for Car, nor a Person_sitting for Pedestrian. The `vehicle` group
+takes Car, Van and Truck labels against any vehicle class of the model, class-agnostic inside it.
+Model classes are matched to KITTI classes by name (COCO names through distance.ALIASES: a COCO
+model's "car" is Car, "bus" and "truck" are Truck).
+
+Distances are scored against the label's depth z and, beside it, the Euclidean distance of the
+label's bottom centre (x, y, z), for objects with 0 < z <= max_depth. Every registered distance
+method runs on the same boxes, so the report can put the chosen one beside the paper's pinhole
+rule; `config.distance` is the one reported as "distance" in the JSON.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from monodist import __version__, kitti
+from monodist.ap import GroundTruth, box_iou, evaluate_ap
+from monodist.camera import Intrinsics, load_calib
+from monodist.depth.metrics import binned_metrics
+from monodist.detections import Detections
+from monodist.distance import ALIASES, DistanceMethod, available_methods, get_method
+from monodist.errors import MonodistError
+
+VEHICLES: tuple[str, ...] = ("Car", "Van", "Truck")
+VEHICLE_GROUP = "vehicle"
+AP_IOUS: tuple[float, ...] = (0.5, 0.7)
+MATCH_IOU = 0.5
+# Detector settings for AP: every box down to a low score, as AP needs the whole ranking.
+AP_CONF, AP_NMS_IOU = 0.001, 0.6
+# KITTI devkit: a neighbouring class's labelled box is neither a miss nor a false positive.
+NEIGHBOURS: dict[str, tuple[str, ...]] = {"Car": ("Van",), "Pedestrian": ("Person_sitting",)}
+
+# The paper's KITTI figures (Vehicle-Related Distance Estimation Using Customized YOLOv7,
+# Tables 1 and 2): overall, and AbsRel per range.
+PAPER_FIGURES: dict[str, float] = {"abs_rel": 0.134, "sq_rel": 1.528, "rmse": 4.253}
+PAPER_BIN_ABS_REL: dict[str, float] = {"0-10": 0.117, "10-20": 0.139, ">20": 0.173}
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What `monodist eval` measures; saved as the "config" of the JSON report.
+
+    conf: score threshold of the detections whose distances are scored (AP uses every box).
+    """
+
+    data: Path
+    model: Path | None = None
+    gt_boxes: bool = False
+    distance: str = "fused"
+    classes: tuple[str, ...] = kitti.DEFAULT_CLASSES
+    max_depth_m: float = 80.0
+    camera_height_m: float | None = None
+    conf: float = 0.25
+    imgsz: int | None = None
+    threads: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.gt_boxes == (self.model is not None):
+            raise MonodistError("give either a model or --gt-boxes (not both, not neither)")
+        unknown = [c for c in self.classes if c not in kitti.DEFAULT_CLASSES]
+        if unknown or not self.classes:
+            raise MonodistError(
+                f"unknown classes {unknown}; KITTI classes: {', '.join(kitti.DEFAULT_CLASSES)}"
+            )
+        if not self.max_depth_m > 0:
+            raise MonodistError(f"--max-depth must be positive, got {self.max_depth_m:g}")
+        if self.distance not in available_methods():
+            get_method(self.distance)  # raises with the list of known methods
+
+
+@dataclass
+class DistanceSamples:
+    """One entry per scored box: its label class, true depth and distance, and each method's."""
+
+    cls: list[str] = field(default_factory=list)
+    depth: list[float] = field(default_factory=list)
+    dist: list[float] = field(default_factory=list)
+    pred_depth: dict[str, list[float]] = field(default_factory=dict)
+    pred_dist: dict[str, list[float]] = field(default_factory=dict)
+
+    def add(self, objects: Sequence[kitti.KittiObject], results: dict[str, Detections]) -> None:
+        for obj in objects:
+            self.cls.append(obj.type)
+            self.depth.append(obj.location[2])
+            self.dist.append(float(np.linalg.norm(obj.location)))
+        for name, dets in results.items():
+            self.pred_depth.setdefault(name, []).extend(np.asarray(dets.depth_m, float).tolist())
+            self.pred_dist.setdefault(name, []).extend(np.asarray(dets.distance_m, float).tolist())
+
+    def arrays(self, group: str, method: str, euclidean: bool = False) -> tuple[np.ndarray, ...]:
+        """(pred, truth) of the boxes of a class or the vehicle group, for one method."""
+        members = VEHICLES if group == VEHICLE_GROUP else (group,)
+        sel = np.isin(np.asarray(self.cls, dtype=object), members)
+        pred = self.pred_dist if euclidean else self.pred_depth
+        truth = self.dist if euclidean else self.depth
+        return np.asarray(pred.get(method, []), float)[sel], np.asarray(truth, float)[sel]
+
+
+@dataclass
+class EvalResult:
+    """Everything `monodist eval` reports; `to_json` gives the documented JSON shape."""
+
+    config: EvalConfig
+    layout: str
+    frames: int
+    seconds: float
+    groups: tuple[str, ...]
+    samples: DistanceSamples
+    n_labelled: dict[str, int]  # labelled boxes per group within the depth range
+    detection: dict[str, dict[str, float | int | None]] | None = None
+
+    def distance(self, method: str, euclidean: bool = False) -> dict[str, dict]:
+        """{group: {"all": metrics, "bins": {...}}} for one method."""
+        out = {}
+        for group in self.groups:
+            pred, truth = self.samples.arrays(group, method, euclidean)
+            out[group] = binned_metrics(pred, truth, max_depth=self.config.max_depth_m)
+        return out
+
+    def to_json(self) -> dict:
+        config = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self.config).items()}
+        config |= {
+            "layout": self.layout,
+            "frames": self.frames,
+            "classes": list(self.config.classes),
+            "ap": {
+                "iou_thresholds": list(AP_IOUS),
+                "interpolation": "all-point",
+                "ignored": "DontCare regions; Van labels for Car, Person_sitting for Pedestrian",
+            },
+            "distance_match_iou": None if self.config.gt_boxes else MATCH_IOU,
+            "monodist_version": __version__,
+        }
+        report: dict = {
+            "distance": self.distance(self.config.distance),
+            "distance_euclidean": self.distance(self.config.distance, euclidean=True),
+        }
+        if self.detection is not None:
+            report["detection"] = self.detection
+        report["config"] = config
+        return report
+
+
+def _groups(classes: Sequence[str]) -> tuple[str, ...]:
+    has_vehicle = any(c in VEHICLES for c in classes)
+    return (*classes, VEHICLE_GROUP) if has_vehicle else tuple(classes)
+
+
+def _frame_size(frame: kitti.LabelledFrame, intrinsics: Intrinsics) -> tuple[int, int]:
+    if frame.image is not None:
+        return kitti.read_image_size(frame.image)
+    return kitti.kitti_frame_size(intrinsics.fx, intrinsics.cx, intrinsics.cy)
+
+
+def _gt_detections(objects: Sequence[kitti.KittiObject], classes: Sequence[str]) -> Detections:
+    index = {name: i for i, name in enumerate(classes)}
+    return Detections(
+        xyxy=np.array([o.bbox for o in objects], np.float32).reshape(-1, 4),
+        score=np.ones(len(objects), np.float32),
+        class_id=np.array([index[o.type] for o in objects], np.int64),
+        names=tuple(classes),
+    )
+
+
+def match_detections(
+    dets: Detections, truth_xyxy: np.ndarray, iou: float = MATCH_IOU
+) -> np.ndarray:
+    """(G,) index of the detection matched to each labelled box, -1 where none is.
+
+    Greedy by score, one to one, class-agnostic: each detection, best first, takes the free
+    labelled box it overlaps most (IoU >= iou). A car detected as a truck keeps the truck's
+    distance: that is the estimate a user would get.
+    """
+    matched = np.full(len(truth_xyxy), -1, np.int64)
+    if not len(dets) or not len(truth_xyxy):
+        return matched
+    overlap = box_iou(dets.xyxy, truth_xyxy)  # (D, G)
+    for d in np.argsort(-dets.score, kind="stable"):
+        free = (matched < 0) & (overlap[d] >= iou)
+        if free.any():
+            matched[np.flatnonzero(free)[np.argmax(overlap[d, free])]] = d
+    return matched
+
+
+def model_class_groups(names: Sequence[str], groups: Sequence[str]) -> dict[str, np.ndarray]:
+    """group -> the model's class ids that count for it (by name, COCO aliases mapped)."""
+    kitti_of = [ALIASES.get(n.strip().lower().replace(" ", "_")) for n in names]
+    out = {}
+    for group in groups:
+        members = VEHICLES if group == VEHICLE_GROUP else (group,)
+        out[group] = np.array([i for i, k in enumerate(kitti_of) if k in members], np.int64)
+    return out
+
+
+def _ground_truth(objects: Sequence[kitti.KittiObject], group: str) -> GroundTruth:
+    counted = VEHICLES if group == VEHICLE_GROUP else (group,)
+    neighbours = NEIGHBOURS.get(group, ())
+    boxes = [o for o in objects if o.type in counted or o.type in neighbours]
+    return GroundTruth(
+        xyxy=np.array([o.bbox for o in boxes], np.float32).reshape(-1, 4),
+        class_id=np.zeros(len(boxes), np.int64),
+        ignore=np.array([o.type in neighbours for o in boxes], bool),
+        ignore_regions=np.array(
+            [o.bbox for o in objects if o.type == "DontCare"], np.float32
+        ).reshape(-1, 4),
+    )
+
+
+def detection_ap(
+    detections: Sequence[Detections],
+    objects: Sequence[Sequence[kitti.KittiObject]],
+    groups: Sequence[str],
+) -> dict[str, dict[str, float | int | None]]:
+    """{group: {"ap50", "ap70", "n_gt"}} over frames (detections[i] and objects[i] one frame).
+
+    AP is None where the model has no class for the group or no box of it is labelled.
+    """
+    names = detections[0].names if detections else ()
+    ids = model_class_groups(names, groups)
+    out: dict[str, dict[str, float | int | None]] = {}
+    for group in groups:
+        mine = [d[np.isin(d.class_id, ids[group])] for d in detections]
+        # one class: every box of the group relabelled 0
+        mine = [d.with_fields(class_id=np.zeros(len(d), np.int64), names=(group,)) for d in mine]
+        truths = [_ground_truth(objs, group) for objs in objects]
+        entry: dict[str, float | int | None] = {}
+        for iou in AP_IOUS:
+            result = evaluate_ap(mine, truths, (group,), iou_threshold=iou)
+            ap = float(result.ap[0])
+            usable = len(ids[group]) > 0 and np.isfinite(ap)
+            entry[f"ap{round(iou * 100)}"] = ap if usable else None
+        entry["n_gt"] = int(result.n_gt[0])
+        out[group] = entry
+    return out
+
+
+def evaluate(
+    config: EvalConfig,
+    progress: Callable[[Sequence[kitti.LabelledFrame]], Sequence[kitti.LabelledFrame]]
+    | None = None,
+) -> EvalResult:
+    """Run the evaluation `config` describes. `progress` may wrap the frame list (a tqdm bar)."""
+    start = time.perf_counter()
+    layout = kitti.find_layout(config.data)
+    frames = kitti.labelled_frames(config.data, need_images=not config.gt_boxes)
+    methods: dict[str, DistanceMethod] = {
+        name: get_method(name, config.camera_height_m) for name in available_methods()
+    }
+    detector = None
+    if config.model is not None:
+        from monodist.detector import OnnxDetector
+
+        detector = OnnxDetector(
+            config.model,
+            imgsz=config.imgsz,
+            conf=AP_CONF,
+            iou=AP_NMS_IOU,
+            threads=config.threads,
+        )
+    groups = _groups(config.classes)
+    samples = DistanceSamples()
+    n_labelled = dict.fromkeys(groups, 0)
+    all_dets: list[Detections] = []
+    all_objects: list[list[kitti.KittiObject]] = []
+    calibs: dict[Path, Intrinsics] = {}
+    for frame in progress(frames) if progress else frames:
+        if frame.calib not in calibs:
+            calibs[frame.calib] = load_calib(frame.calib, "P2")
+        intrinsics = calibs[frame.calib]
+        wh = _frame_size(frame, intrinsics)
+        targets = [
+            o for o in frame.objects
+            if o.type in config.classes and 0 < o.location[2] <= config.max_depth_m
+        ]  # fmt: skip
+        for group in groups:
+            members = VEHICLES if group == VEHICLE_GROUP else (group,)
+            n_labelled[group] += sum(o.type in members for o in targets)
+        if detector is None:
+            boxes = _gt_detections(targets, config.classes)
+        else:
+            image = _read_image(frame.image)
+            dets = detector(image)
+            all_dets.append(dets)
+            all_objects.append(frame.objects)
+            confident = dets[dets.score >= config.conf]
+            matched = match_detections(confident, np.array([o.bbox for o in targets]))
+            targets = [o for o, m in zip(targets, matched, strict=True) if m >= 0]
+            boxes = confident[matched[matched >= 0]]
+        if targets:
+            samples.add(targets, {name: m(boxes, intrinsics, wh) for name, m in methods.items()})
+    detection = None if detector is None else detection_ap(all_dets, all_objects, groups)
+    return EvalResult(
+        config=config,
+        layout=layout,
+        frames=len(frames),
+        seconds=time.perf_counter() - start,
+        groups=groups,
+        samples=samples,
+        n_labelled=n_labelled,
+        detection=detection,
+    )
+
+
+def _read_image(path: Path | None) -> np.ndarray:
+    import cv2
+
+    image = None if path is None else cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise MonodistError("cannot decode image", path=path)
+    return image

@@ -1,0 +1,132 @@
+"""Text and markdown tables of an evaluation (monodist.evaluate.EvalResult).
+
+The text table is for a terminal: per class, every range bin of the chosen method. The markdown
+tables repeat the paper's Table 1 (overall metrics) and Table 2 (AbsRel per range) with the
+paper's published figures beside every method measured on the same boxes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from monodist.depth.metrics import METRIC_KEYS
+from monodist.evaluate import PAPER_BIN_ABS_REL, PAPER_FIGURES, VEHICLE_GROUP, EvalResult
+
+_HEADERS = {
+    "abs_rel": "AbsRel",
+    "sq_rel": "SqRel",
+    "rmse": "RMSE",
+    "rmse_log": "RMSElog",
+    "mae": "MAE",
+    "delta1": "d<1.25",
+    "delta2": "d<1.25^2",
+    "delta3": "d<1.25^3",
+}
+_DIGITS = {"rmse": 2, "mae": 2}
+
+
+def _fmt(key: str, value: float | int | None) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.{_DIGITS.get(key, 3)}f}"
+
+
+def summary_line(result: EvalResult) -> str:
+    c = result.config
+    what = "ground-truth boxes" if c.gt_boxes else f"model {c.model}"
+    return (
+        f"monodist eval: {result.frames} frames ({result.layout} layout) in "
+        f"{result.seconds:.1f} s, {what}, distance {c.distance}, 0 < z <= {c.max_depth_m:g} m"
+    )
+
+
+def distance_table(result: EvalResult, euclidean: bool = False) -> str:
+    """Per class and range bin: n and every metric of the chosen method."""
+    metrics = result.distance(result.config.distance, euclidean)
+    truth = "Euclidean distance of the label's (x, y, z)" if euclidean else "the label's depth z"
+    head = f"{'class':<11}{'range':<7}{'n':>6}" + "".join(f"{_HEADERS[k]:>10}" for k in METRIC_KEYS)
+    lines = [f"Distance ({result.config.distance}) against {truth}", head]
+    for group, entry in metrics.items():
+        rows = {"all": entry["all"], **entry["bins"]}
+        if euclidean:
+            rows = {"all": entry["all"]}
+        for i, (name, m) in enumerate(rows.items()):
+            label = group if i == 0 else ""
+            cells = "".join(f"{_fmt(k, m[k]):>10}" for k in METRIC_KEYS)
+            lines.append(f"{label:<11}{name:<7}{m['n']:>6}{cells}")
+    if not result.config.gt_boxes:
+        matched = {g: m["all"]["n"] for g, m in metrics.items()}
+        lines.append(
+            "matched labelled boxes (IoU >= 0.5): "
+            + ", ".join(f"{g} {matched[g]}/{result.n_labelled[g]}" for g in metrics)
+        )
+    return "\n".join(lines)
+
+
+def detection_table(detection: Mapping[str, Mapping[str, float | int | None]]) -> str:
+    lines = [
+        "Detection AP (all-point interpolation, DontCare ignored)",
+        f"{'class':<11}{'n_gt':>6}{'AP50':>8}{'AP70':>8}",
+    ]
+    for group, entry in detection.items():
+        lines.append(
+            f"{group:<11}{entry['n_gt']:>6}{_fmt('ap', entry['ap50']):>8}"
+            f"{_fmt('ap', entry['ap70']):>8}"
+        )
+    return "\n".join(lines)
+
+
+def _methods_in_order(result: EvalResult) -> list[str]:
+    """The chosen method first after pinhole (the paper's baseline), then the others."""
+    names = list(result.samples.pred_depth)
+    first = ["pinhole", result.config.distance]
+    return list(dict.fromkeys([n for n in first if n in names] + names))
+
+
+def paper_tables(result: EvalResult) -> str:
+    """Markdown: the paper's Table 1 and Table 2 forms, for Car (else the vehicle group)."""
+    group = "Car" if "Car" in result.groups else VEHICLE_GROUP
+    if group not in result.groups:
+        return ""
+    boxes = "ground-truth" if result.config.gt_boxes else "matched detected"
+    per_method = {m: result.distance(m)[group] for m in _methods_in_order(result)}
+    keys = ("abs_rel", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3")
+    t1 = [
+        f"Table 1 form: {group}, {boxes} boxes, 0 < z <= {result.config.max_depth_m:g} m",
+        "",
+        "| method | n | " + " | ".join(_HEADERS[k] for k in keys) + " |",
+        "|---|---:|" + "---:|" * len(keys),
+        "| paper (published, its own test set) | - | "
+        + " | ".join(_fmt(k, PAPER_FIGURES.get(k)) for k in keys)
+        + " |",
+    ]
+    for method, entry in per_method.items():
+        m = entry["all"]
+        t1.append(f"| {method} | {m['n']} | " + " | ".join(_fmt(k, m[k]) for k in keys) + " |")
+    bins = ("0-10", "10-20", ">20", "20-40", "40-80")
+    t2 = [
+        f"Table 2 form: {group} AbsRel per range of the true depth",
+        "",
+        "| method | " + " | ".join(f"{b} m" for b in bins) + " |",
+        "|---|" + "---:|" * len(bins),
+        "| paper (published) | "
+        + " | ".join(_fmt("abs_rel", PAPER_BIN_ABS_REL.get(b)) for b in bins)
+        + " |",
+    ]
+    for method, entry in per_method.items():
+        cells = [
+            f"{_fmt('abs_rel', entry['bins'][b]['abs_rel'])} ({entry['bins'][b]['n']})"
+            for b in bins
+        ]
+        t2.append(f"| {method} | " + " | ".join(cells) + " |")
+    t2.append("")
+    t2.append("(n) boxes per range.")
+    return "\n".join(t1) + "\n\n" + "\n".join(t2)
+
+
+def full_report(result: EvalResult) -> str:
+    parts = [summary_line(result)]
+    if result.detection is not None:
+        parts.append(detection_table(result.detection))
+    parts += [distance_table(result), distance_table(result, euclidean=True), paper_tables(result)]
+    return "\n\n".join(p for p in parts if p)

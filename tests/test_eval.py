@@ -1,0 +1,288 @@
+"""`monodist eval`: JSON shape, ground-truth-box mode on a fixture, AP and matching on a synthetic
+frame with known detections (the fake model), the tracking layout, and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from monodist import kitti
+from monodist.camera import load_calib
+from monodist.cli import app
+from monodist.depth.metrics import METRIC_KEYS
+from monodist.detections import Detections
+from monodist.distance import KITTI_HEIGHTS, pinhole
+from monodist.errors import MonodistError
+from monodist.evaluate import EvalConfig, detection_ap, evaluate, match_detections
+from test_pipeline import FAKE_NAMES, KITTI_CALIB, write_fake_model
+
+runner = CliRunner()
+FIXTURE = Path(__file__).parent / "data" / "kitti"
+BINS = {"0-10", "10-20", "20-40", "40-80", ">20"}
+FY = 721.5377  # P2[1, 1] of the fixture calib
+
+
+def eval_cli(*args: object) -> object:
+    return runner.invoke(app, ["eval", *map(str, args)])
+
+
+def label(kind: str, box: tuple[float, ...], z: float, x: float = 0.0) -> str:
+    h = KITTI_HEIGHTS[kind].mean_m if kind in KITTI_HEIGHTS else -1
+    return f"{kind} 0.00 0 0.0 {' '.join(f'{v:.2f}' for v in box)} {h} 1.8 4.0 {x} 1.6 {z} 0.0\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# ground-truth boxes
+
+
+def test_gt_boxes_json_has_exactly_the_documented_shape(tmp_path: Path) -> None:
+    out = tmp_path / "eval.json"
+    result = eval_cli("--data", FIXTURE, "--gt-boxes", "--json", out, "-q")
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert set(report) == {"distance", "distance_euclidean", "config"}  # no "detection"
+    assert set(report["distance"]) == {*kitti.DEFAULT_CLASSES, "vehicle"}
+    for entry in report["distance"].values():
+        assert set(entry) == {"all", "bins"}
+        assert set(entry["bins"]) == BINS
+        assert set(METRIC_KEYS) | {"n"} <= set(entry["all"])
+    assert report["config"]["layout"] == "object"
+    assert report["config"]["gt_boxes"] is True
+
+
+def test_gt_boxes_pinhole_figures_by_hand(tmp_path: Path) -> None:
+    """The fixture frame's Car (h 21.58 px, z 58.49 m) through Z = fy * 1.527 / h."""
+    out = tmp_path / "eval.json"
+    args = ("--data", FIXTURE, "--gt-boxes", "--distance", "pinhole", "--json", out, "-q")
+    assert eval_cli(*args).exit_code == 0
+    car = json.loads(out.read_text())["distance"]["Car"]
+    z_hat = FY * KITTI_HEIGHTS["Car"].mean_m / (203.12 - 181.54)
+    assert car["all"]["n"] == 1
+    assert car["all"]["abs_rel"] == pytest.approx(abs(z_hat - 58.49) / 58.49, rel=1e-5)
+    assert car["bins"]["40-80"]["n"] == 1 and car["bins"]["0-10"]["n"] == 0
+    vehicle = json.loads(out.read_text())["distance"]["vehicle"]
+    assert vehicle["all"]["n"] == 2  # the Car and the Truck
+
+
+def test_max_depth_and_classes(tmp_path: Path) -> None:
+    out = tmp_path / "eval.json"
+    args = ("--data", FIXTURE, "--gt-boxes", "--classes", "car,truck", "--max-depth", "60")
+    assert eval_cli(*args, "--json", out, "-q").exit_code == 0
+    report = json.loads(out.read_text())
+    assert set(report["distance"]) == {"Car", "Truck", "vehicle"}
+    assert report["distance"]["Truck"]["all"]["n"] == 0  # z 69.44 > 60
+    assert report["distance"]["Car"]["all"]["n"] == 1
+
+
+def test_readable_and_markdown_tables_are_printed() -> None:
+    result = eval_cli("--data", FIXTURE, "--gt-boxes")
+    assert result.exit_code == 0
+    assert "Distance (fused) against the label's depth z" in result.stdout
+    assert "| paper (published, its own test set) | - | 0.134 | 1.528 | 4.25 |" in result.stdout
+    assert "| pinhole | 1 |" in result.stdout  # the paper's rule beside it, same boxes
+
+
+def test_plots_are_written(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    result = eval_cli("--data", FIXTURE, "--gt-boxes", "--plots", tmp_path / "plots", "-q")
+    assert result.exit_code == 0, result.output
+    for name in ("distance_error.png", "abs_rel_per_bin.png"):
+        image = cv2.imread(str(tmp_path / "plots" / name))
+        assert image is not None and image.shape[0] > 100
+
+
+def test_frame_without_objects_is_fine(tmp_path: Path) -> None:
+    data = copy_fixture(tmp_path)
+    (data / "label_2" / "000002.txt").write_text("")
+    shutil.copy(KITTI_CALIB, data / "calib" / "000002.txt")
+    result = evaluate(EvalConfig(data, gt_boxes=True))
+    assert result.frames == 2
+    assert result.distance("pinhole")["Car"]["all"]["n"] == 1
+
+
+def test_tracking_layout_without_images(tmp_path: Path) -> None:
+    data = tmp_path / "tracking"
+    (data / "label_02").mkdir(parents=True)
+    (data / "calib").mkdir()
+    shutil.copy(KITTI_CALIB, data / "calib" / "0003.txt")
+    lines = [
+        f"0 1 {label('Car', (100, 150, 200, 220), 12.0)}",
+        f"0 2 {label('Pedestrian', (500, 140, 530, 230), 9.0)}",
+        f"2 1 {label('Car', (105, 152, 210, 225), 11.5)}",
+    ]
+    (data / "label_02" / "0003.txt").write_text("".join(lines))
+    frames = kitti.labelled_frames(data)
+    assert [f.key for f in frames] == ["0003/000000", "0003/000001", "0003/000002"]
+    assert frames[0].track_ids == (1, 2) and frames[1].objects == []
+    result = evaluate(EvalConfig(data, gt_boxes=True))
+    assert result.layout == "tracking"
+    assert result.distance("pinhole")["Car"]["all"]["n"] == 2
+    assert result.distance("pinhole")["Pedestrian"]["all"]["n"] == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# with a model: the fake model always finds the same boxes, so AP and matches are known
+
+
+def synthetic_frame(tmp_path: Path) -> Path:
+    """A 640x192 frame (network input 640x192, no letterbox padding) labelled so that the fake
+    model's Car and Van boxes are exact hits, a Pedestrian is missed, and its low-score Truck
+    box lies in a DontCare region."""
+    data = tmp_path / "synthetic"
+    for sub in ("image_2", "label_2", "calib"):
+        (data / sub).mkdir(parents=True)
+    cv2.imwrite(str(data / "image_2" / "000000.png"), np.full((192, 640, 3), 90, np.uint8))
+    shutil.copy(KITTI_CALIB, data / "calib" / "000000.txt")
+    (data / "label_2" / "000000.txt").write_text(
+        label("Car", (240, 48, 400, 144), 20.0)
+        + label("Van", (96, 96.0, 160, 134.4), 30.0)
+        + label("Pedestrian", (10, 10, 30, 60), 10.0)
+        + "DontCare -1 -1 -10 470.00 80.00 560.00 110.00 -1 -1 -1 -1000 -1000 -1000 -10\n"
+    )
+    return data
+
+
+def test_ap_and_distance_on_known_detections(tmp_path: Path) -> None:
+    model = write_fake_model(tmp_path / "fake.onnx")
+    data = synthetic_frame(tmp_path)
+    out = tmp_path / "eval.json"
+    result = eval_cli("--data", data, "--model", model, "--distance", "pinhole", "--json", out)
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    det = report["detection"]
+    assert det["Car"] == {"ap50": 1.0, "ap70": 1.0, "n_gt": 1}
+    assert det["Van"]["ap50"] == 1.0
+    assert det["Pedestrian"] == {"ap50": 0.0, "ap70": 0.0, "n_gt": 1}
+    assert det["Truck"]["ap50"] is None and det["Truck"]["n_gt"] == 0  # nothing labelled
+    assert det["vehicle"]["ap50"] == 1.0  # the Truck false positive is inside DontCare
+    dist = report["distance"]
+    assert dist["Car"]["all"]["n"] == 1 and dist["Van"]["all"]["n"] == 1
+    assert dist["Pedestrian"]["all"]["n"] == 0  # missed: not in the distance figures
+    z_hat = FY * KITTI_HEIGHTS["Car"].mean_m / 96.0
+    assert dist["Car"]["all"]["abs_rel"] == pytest.approx(abs(z_hat - 20) / 20, rel=1e-4)
+    assert "vehicle 2/2" in result.stdout and "Pedestrian 0/1" in result.stdout
+
+
+def test_eval_with_a_real_export(random_model: Path, tmp_path: Path) -> None:
+    out = tmp_path / "eval.json"
+    result = eval_cli("--data", FIXTURE, "--model", random_model, "--json", out, "-q")
+    assert result.exit_code == 0, result.output
+    det = json.loads(out.read_text())["detection"]
+    assert det["Car"]["n_gt"] == 1 and det["vehicle"]["n_gt"] == 2
+    assert all(e["ap50"] is None or 0 <= e["ap50"] <= 1 for e in det.values())
+
+
+def test_match_detections_is_one_to_one_by_score() -> None:
+    truth = np.array([[0, 0, 10, 10], [20, 0, 30, 10]], float)
+    dets = Detections(
+        xyxy=np.array([[0, 0, 10, 10], [0, 0, 10, 11], [21, 0, 31, 10], [50, 0, 60, 10]]),
+        score=np.array([0.5, 0.9, 0.7, 0.99]),
+        class_id=np.zeros(4, np.int64),
+        names=("Car",),
+    )
+    # The 0.9 box takes the first truth; the 0.5 duplicate is left over; the far box matches none.
+    assert match_detections(dets, truth).tolist() == [1, 2]
+    assert match_detections(dets, truth, iou=0.95).tolist() == [0, -1]
+
+
+def test_vehicle_group_is_class_agnostic_and_van_is_not_a_car_miss() -> None:
+    objects = [
+        kitti.parse_label_line(label("Truck", (0, 0, 10, 10), 20), "x", 1),
+        kitti.parse_label_line(label("Van", (20, 0, 30, 10), 20), "x", 2),
+    ]
+    # The model calls the truck a car and finds nothing at the van.
+    found = Detections(np.array([[0, 0, 10, 10]]), np.array([0.8]), np.array([0]), FAKE_NAMES)
+    ap = detection_ap([found], [objects], ("Car", "Van", "Truck", "vehicle"))
+    assert ap["vehicle"]["ap50"] == pytest.approx(0.5)  # one of two vehicles found
+    assert ap["Car"]["n_gt"] == 0 and ap["Car"]["ap50"] is None  # a Van is not a missed Car
+    assert ap["Truck"]["ap50"] == 0.0  # the truck itself was not found as a truck
+
+
+def test_coco_model_names_map_to_kitti_classes() -> None:
+    objects = [kitti.parse_label_line(label("Car", (0, 0, 10, 10), 20), "x", 1)]
+    found = Detections(
+        np.array([[0, 0, 10, 10]]), np.array([0.8]), np.array([2]), ("person", "bicycle", "car")
+    )
+    ap = detection_ap([found], [objects], ("Car", "Van", "vehicle"))
+    assert ap["Car"]["ap50"] == 1.0 and ap["vehicle"]["ap50"] == 1.0
+    assert ap["Van"]["ap50"] is None  # no van class in COCO
+
+
+def test_pinhole_in_eval_equals_the_detect_method(tmp_path: Path) -> None:
+    result = evaluate(EvalConfig(FIXTURE, gt_boxes=True, classes=("Car",)))
+    obj = next(o for o in kitti.read_labels(FIXTURE / "label_2" / "000001.txt") if o.type == "Car")
+    dets = Detections(np.array([obj.bbox]), np.ones(1), np.zeros(1, np.int64), ("Car",))
+    z = pinhole(dets, load_calib(KITTI_CALIB), (1242, 375)).depth_m[0]
+    assert result.samples.pred_depth["pinhole"] == [pytest.approx(z)]
+
+
+# ---------------------------------------------------------------------------------------------
+# bad input: one line naming the file, exit status 2
+
+
+def copy_fixture(tmp_path: Path) -> Path:
+    data = tmp_path / "kitti"
+    shutil.copytree(FIXTURE, data)
+    return data
+
+
+def assert_one_line_error(result: object, *fragments: str) -> None:
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.output
+    for fragment in fragments:
+        assert fragment in lines[0]
+
+
+def test_wrong_field_count(tmp_path: Path) -> None:
+    data = copy_fixture(tmp_path)
+    (data / "label_2" / "000001.txt").write_text("Car 0.00 0 1.85 387.63 181.54\n")
+    assert_one_line_error(eval_cli("--data", data, "--gt-boxes"), "000001.txt", "line 1", "fields")
+
+
+def test_label_without_calib(tmp_path: Path) -> None:
+    data = copy_fixture(tmp_path)
+    (data / "calib" / "000001.txt").unlink()
+    assert_one_line_error(eval_cli("--data", data, "--gt-boxes"), "000001.txt", "no calib file")
+
+
+def test_empty_folder(tmp_path: Path) -> None:
+    (tmp_path / "label_2").mkdir()
+    assert_one_line_error(eval_cli("--data", tmp_path, "--gt-boxes"), "label_2", "no .txt label")
+
+
+def test_neither_layout(tmp_path: Path) -> None:
+    (tmp_path / "images").mkdir()
+    assert_one_line_error(eval_cli("--data", tmp_path, "--gt-boxes"), "neither KITTI object")
+
+
+def test_missing_images_with_a_model(tmp_path: Path) -> None:
+    data = copy_fixture(tmp_path)
+    (data / "image_2" / "000001.png").unlink()
+    model = write_fake_model(tmp_path / "fake.onnx")
+    assert_one_line_error(eval_cli("--data", data, "--model", model), "have no image")
+
+
+def test_bad_tracking_line(tmp_path: Path) -> None:
+    (tmp_path / "label_02").mkdir()
+    (tmp_path / "calib").mkdir()
+    shutil.copy(KITTI_CALIB, tmp_path / "calib" / "0000.txt")
+    (tmp_path / "label_02" / "0000.txt").write_text(label("Car", (0, 0, 9, 9), 5))  # no frame
+    assert_one_line_error(eval_cli("--data", tmp_path, "--gt-boxes"), "0000.txt", "17")
+
+
+def test_model_and_gt_boxes_together(tmp_path: Path) -> None:
+    model = write_fake_model(tmp_path / "fake.onnx")
+    assert_one_line_error(eval_cli("--data", FIXTURE, "--gt-boxes", "--model", model), "--gt-boxes")
+
+
+def test_config_needs_one_mode() -> None:
+    with pytest.raises(MonodistError, match="either a model or --gt-boxes"):
+        EvalConfig(FIXTURE)
