@@ -1,4 +1,4 @@
-"""Shared fixtures. The environment is made offline first: onnxruntime must never phone home."""
+"""Shared fixtures. The environment is made offline first: onnxruntime and Ray never phone home."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 os.environ["ORT_DISABLE_TELEMETRY"] = "1"
+os.environ["RAY_USAGE_STATS_ENABLED"] = "0"  # Ray (batch --engine ray) must not phone home either
 
 KITTI_NAMES = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
 

@@ -151,6 +151,13 @@ def _root(ctx: typer.Context, debug: DebugOpt = False) -> None:
 # detect
 
 
+def _quiet_opencv() -> None:
+    """OpenCV and its FFmpeg print their own lines for damaged videos; monodist reports them
+    itself, in one line. Must be set before OpenCV opens its first video."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+
+
 def _split_classes(value: str | None) -> list[str] | None:
     if value is None:
         return None
@@ -254,9 +261,7 @@ def detect(
     debug = _debug(ctx, debug)
     with _user_errors(debug), _cli_logging(debug):
         if not debug:
-            # FFmpeg (inside OpenCV) prints its own lines for damaged videos; monodist reports
-            # them itself. Must be set before OpenCV opens its first video.
-            os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+            _quiet_opencv()
         from monodist import pipeline
         from monodist.camera import CalibrationSource
         from monodist.detector import OnnxDetector, read_names_file
@@ -297,6 +302,149 @@ def detect(
         if summary.frames == 0 and summary.failed and not summary.interrupted:
             raise typer.Exit(summary.exit_code)  # each failure has been printed already
         if not quiet or summary.interrupted:
+            typer.echo(summary.line())
+        raise typer.Exit(summary.exit_code)
+
+
+# ---------------------------------------------------------------------------------------------
+# batch
+
+
+class Engine(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
+@app.command()
+def batch(
+    ctx: typer.Context,
+    root: Annotated[
+        Path,
+        typer.Argument(help="Archive folder: videos and image folders, searched recursively."),
+    ],
+    out: Annotated[Path, typer.Option(help="Output folder (mirrors the archive's tree).")],
+    calib: Annotated[
+        Path | None,
+        typer.Option(
+            help="One calibration file for every input. Default: the nearest calib.txt / "
+            "intrinsics.json / intrinsics.yaml in the input's folder or above.",
+            dir_okay=False,
+            show_default=False,
+        ),
+    ] = None,
+    workers: Annotated[
+        int | None,
+        typer.Option(min=1, help="Worker processes. Default: one per core.", show_default=False),
+    ] = None,
+    resume: Annotated[
+        bool,
+        typer.Option("--resume", help="Skip inputs done in OUT/manifest.jsonl and unchanged."),
+    ] = False,
+    engine: Annotated[Engine, typer.Option(help="local processes or Ray tasks.")] = Engine.local,
+    ray_address: Annotated[
+        str | None,
+        typer.Option(
+            help="Ray cluster to join (auto, ray://HOST:10001). Default: a local Ray instance.",
+            show_default=False,
+        ),
+    ] = None,
+    model: ModelOpt = None,
+    names: NamesOpt = None,
+    camera: Annotated[
+        str, typer.Option(help="Camera to read from a KITTI calib: P0..P3, P_rect_02, K_02.")
+    ] = "P2",
+    imgsz: Annotated[
+        int | None,
+        typer.Option(min=32, help="Long side of the network input. Default: the model's (640)."),
+    ] = None,
+    conf: Annotated[float, typer.Option(min=0.0, max=1.0, help="Score threshold.")] = 0.25,
+    iou: Annotated[float, typer.Option(min=0.0, max=1.0, help="NMS IoU threshold.")] = 0.45,
+    classes: Annotated[
+        str | None,
+        typer.Option(help="Keep only these classes, comma separated: car,van,truck."),
+    ] = None,
+    distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
+    camera_height: CameraHeightOpt = None,
+    threads: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="onnxruntime threads per worker. Default: cores / workers.",
+            show_default=False,
+        ),
+    ] = None,
+    save_video: Annotated[
+        bool, typer.Option("--save-video", help="Also write OUT/<input>/annotated.mp4.")
+    ] = False,
+    fps: Annotated[
+        float,
+        typer.Option(help="Frame rate of image sequences, and of videos whose header has none."),
+    ] = 10.0,
+    vid_stride: Annotated[int, typer.Option(min=1, help="Keep every N-th frame.")] = 1,
+    max_frames: Annotated[
+        int | None,
+        typer.Option(min=1, help="Stop each input after N frames.", show_default=False),
+    ] = None,
+    quiet: QuietOpt = False,
+    debug: DebugOpt = False,
+) -> None:
+    """Run detect over a whole archive: resumable, in parallel, optionally on Ray.
+
+    Writes OUT/<input>/detections.csv per video or image folder, OUT/manifest.jsonl (one
+    line per finished input) and OUT/summary.csv. Exit status: 0 all done, 1 some input
+    failed, 2 bad arguments, 130 interrupted (finish with --resume).
+    """
+    debug = _debug(ctx, debug)
+    with _user_errors(debug), _cli_logging(debug):
+        if not debug:
+            _quiet_opencv()  # also in the workers, which inherit the environment
+        from monodist.batch.runner import BatchConfig, default_workers, run_batch
+        from monodist.batch.task import DetectOptions
+        from monodist.detector import read_names_file
+
+        if not fps > 0:
+            raise MonodistError(f"--fps must be a positive number, got {fps:g}")
+        cores = default_workers()
+        n_workers = workers or cores
+        split = _split_classes(classes)
+        options = DetectOptions(
+            model=_model_path(model).resolve(),
+            names=None if names is None else tuple(read_names_file(names)),
+            imgsz=imgsz,
+            conf=conf,
+            iou=iou,
+            classes=None if split is None else tuple(split),
+            distance=distance.value,
+            camera_height_m=camera_height,
+            camera=camera,
+            fps=fps,
+            vid_stride=vid_stride,
+            max_frames=max_frames,
+            save_video=save_video,
+            threads=threads or max(1, cores // n_workers),
+        )
+        if calib is not None:
+            from monodist.camera import load_calib
+
+            load_calib(calib, camera)  # a bad --calib fails now, not once per input
+        summary = run_batch(
+            BatchConfig(
+                root=root,
+                out=out,
+                options=options,
+                calib=None if calib is None else calib.resolve(),
+                workers=n_workers,
+                resume=resume,
+                engine=engine.value,
+                ray_address=ray_address,
+                progress=not quiet,
+            )
+        )
+        table = summary.failed_table()
+        if table:
+            typer.echo(table, err=True)
+        if not quiet or summary.interrupted:
+            typer.echo(summary.discovery.line())
             typer.echo(summary.line())
         raise typer.Exit(summary.exit_code)
 

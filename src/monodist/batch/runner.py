@@ -1,0 +1,217 @@
+"""A batch run from top to bottom: discover -> skip what --resume may -> engine -> manifest.
+
+    inputs = discover(root)                       # stable order, calibration per input
+    todo = inputs not done (or changed) in DIR/manifest.jsonl
+    for result in engine(todo):                   # local processes or Ray, finishing order
+        append its manifest line                  # only now: its outputs are complete
+    write DIR/summary.csv; print the failed inputs
+
+Exit status: 0 all inputs done, 1 some failed, 130 interrupted (the unfinished inputs are
+redone by --resume).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from monodist.batch.discover import BatchInput, Discovery, discover
+from monodist.batch.engines import run_local, run_ray
+from monodist.batch.manifest import COMPLETE, ManifestWriter, read_manifest, write_summary
+from monodist.batch.task import DetectOptions, InputResult, InputTask
+from monodist.errors import MonodistError
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    root: Path
+    out: Path
+    options: DetectOptions
+    calib: Path | None = None
+    workers: int = 1
+    resume: bool = False
+    engine: str = "local"  # "local" or "ray"
+    ray_address: str | None = None
+    progress: bool = True
+
+
+@dataclass
+class BatchSummary:
+    """What the run did: this run's entries (in discovery order) and the walk's counts."""
+
+    discovery: Discovery
+    entries: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+    interrupted: bool = False
+
+    def count(self, status: str) -> int:
+        return sum(e["status"] == status for e in self.entries)
+
+    @property
+    def frames(self) -> int:
+        return sum(e["frames"] for e in self.entries if e["status"] != "skipped")
+
+    @property
+    def exit_code(self) -> int:
+        if self.interrupted:
+            return 130
+        return 1 if self.count("failed") else 0
+
+    def line(self) -> str:
+        head = "interrupted: " if self.interrupted else ""
+        fps = self.frames / self.seconds if self.seconds > 0 else 0.0
+        return (
+            f"{head}{len(self.entries)} inputs: {self.count('done')} done, "
+            f"{self.count('failed')} failed, {self.count('skipped')} skipped (done before); "
+            f"{self.frames} frames in {self.seconds:.1f} s ({fps:.1f} frames/s)"
+        )
+
+    def failed_table(self) -> str:
+        failed = [e for e in self.entries if e["status"] == "failed"]
+        if not failed:
+            return ""
+        width = max(len(e["path"]) for e in failed)
+        lines = [f"{'failed input':<{width}}  reason"]
+        lines += [f"{e['path']:<{width}}  {e['error']}" for e in failed]
+        return "\n".join(lines)
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+
+
+def _task(item: BatchInput, out: Path) -> InputTask:
+    out_dir = out if item.rel == "." else out / item.rel
+    calib = None if item.calib is None else str(item.calib)
+    return InputTask(item.rel, item.kind, str(item.path), calib, str(out_dir))
+
+
+def _entry(item: BatchInput, result: InputResult) -> dict:
+    size, mtime = item.fingerprint()
+    entry = {"path": item.rel, "kind": item.kind, "size": size, "mtime": mtime}
+    entry |= result.to_dict()
+    del entry["rel"]
+    prefix = "" if item.rel == "." else f"{item.rel}/"
+    entry["outputs"] = [prefix + name for name in result.outputs]
+    entry["calib"] = None if item.calib is None else str(item.calib)
+    return entry
+
+
+def _expected_frames(item: BatchInput, options: DetectOptions) -> int:
+    """Frames the input will yield, for the progress bar (0 where the header says nothing)."""
+    if item.kind == "images":
+        n = len(item.files)
+    elif item.kind == "video":
+        import cv2
+
+        capture = cv2.VideoCapture(str(item.path))
+        n = max(0, int(capture.get(cv2.CAP_PROP_FRAME_COUNT))) if capture.isOpened() else 0
+        capture.release()
+    else:
+        return 0
+    n = -(-n // options.vid_stride)
+    return n if options.max_frames is None else min(n, options.max_frames)
+
+
+def run_batch(config: BatchConfig) -> BatchSummary:
+    """Process every input under config.root into config.out (see the module docstring)."""
+    if config.workers < 1:
+        raise MonodistError(f"--workers must be 1 or more, got {config.workers}")
+    if config.engine not in ("local", "ray"):
+        raise MonodistError(f"--engine must be local or ray, got {config.engine!r}")
+    start = time.perf_counter()
+    out = Path(config.out)
+    if out.resolve().is_relative_to(Path(config.root).resolve()):
+        raise MonodistError("--out must not lie inside the archive (it would be read back)", out)
+    found = discover(config.root, config.calib)
+    previous = read_manifest(out)
+    if previous and not config.resume:
+        raise MonodistError(
+            "already holds a batch run (manifest.jsonl); use --resume or another --out", path=out
+        )
+    summary = BatchSummary(found)
+    by_rel: dict[str, dict] = {}
+    todo: list[BatchInput] = []
+    with ManifestWriter(out) as manifest:
+        for item in found.inputs:
+            prev = previous.get(item.rel)
+            if prev is not None and prev["status"] in COMPLETE and _unchanged(prev, item):
+                entry = {**prev, "status": "skipped"}
+                manifest.append(entry)
+                by_rel[item.rel] = entry
+            else:
+                todo.append(item)
+        items = {item.rel: item for item in todo}
+        tasks = [_task(item, out) for item in todo]
+        bar = _Bar(todo, config) if config.progress else None
+        try:
+            if config.engine == "ray":
+                results = run_ray(
+                    tasks, config.options, config.workers, config.ray_address, bar and bar.event
+                )
+            else:
+                results = run_local(tasks, config.options, config.workers, bar and bar.event)
+            for result in results:
+                entry = _entry(items[result.rel], result)
+                manifest.append(entry)
+                by_rel[result.rel] = entry
+                if bar is not None:
+                    bar.finished(result)
+        except KeyboardInterrupt:
+            summary.interrupted = True
+        finally:
+            if bar is not None:
+                bar.close()
+    summary.entries = [by_rel[i.rel] for i in found.inputs if i.rel in by_rel]
+    write_summary(out, summary.entries)
+    summary.seconds = time.perf_counter() - start
+    return summary
+
+
+def _unchanged(prev: dict, item: BatchInput) -> bool:
+    try:
+        size, mtime = item.fingerprint()
+    except OSError:
+        return False
+    return prev.get("size") == size and prev.get("mtime") == mtime
+
+
+class _Bar:
+    """One overall bar: frames done of the expected total, inputs done, the inputs running."""
+
+    def __init__(self, todo: list[BatchInput], config: BatchConfig) -> None:
+        import sys
+
+        from tqdm import tqdm
+
+        total = sum(_expected_frames(item, config.options) for item in todo)
+        self.n_inputs = len(todo)
+        self.done = 0
+        self.running: dict[str, int] = {}
+        self.bar = tqdm(total=total or None, unit="frame", file=sys.stderr, dynamic_ncols=True)
+        self._describe()
+
+    def _describe(self) -> None:
+        now = ", ".join(list(self.running)[:3]) + (" ..." if len(self.running) > 3 else "")
+        self.bar.set_description(f"inputs {self.done}/{self.n_inputs}", refresh=False)
+        self.bar.set_postfix_str(f"now: {now}" if now else "", refresh=True)
+
+    def event(self, kind: str, rel: str, frames: int) -> None:
+        if kind == "start":
+            self.running[rel] = 0
+            self._describe()
+        else:
+            self.running[rel] = self.running.get(rel, 0) + frames
+            self.bar.update(frames)
+
+    def finished(self, result: InputResult) -> None:
+        counted = self.running.pop(result.rel, 0)
+        if result.frames > counted:
+            self.bar.update(result.frames - counted)
+        self.done += 1
+        self._describe()
+
+    def close(self) -> None:
+        self.bar.close()

@@ -1,0 +1,274 @@
+"""One input through the detect pipeline, in whichever process runs it.
+
+`process_input` is what a worker (a local process or a Ray task) runs: it opens the input, runs
+detector -> distance -> sinks exactly as `monodist detect` does, and publishes the outputs only
+when they are complete: each is written under a temporary name (`.partial`) and renamed at the
+end, so a killed run leaves no file under a final name that is not whole. It never raises for a
+bad input: the result says `failed` with a one-line reason.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import os
+import shutil
+import time
+import traceback
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from monodist.errors import MonodistError
+from monodist.io.sinks import FrameResult, Sink
+
+# Classes whose nearest box is the summary's "closest vehicle" (KITTI and COCO names).
+VEHICLE_NAMES = frozenset({"car", "van", "truck", "bus"})
+PARTIAL = ".partial"
+
+
+@dataclass(frozen=True)
+class DetectOptions:
+    """What every input is run with: detect's model, distance and output options."""
+
+    model: Path
+    names: tuple[str, ...] | None = None
+    imgsz: int | None = None
+    conf: float = 0.25
+    iou: float = 0.45
+    classes: tuple[str, ...] | None = None
+    distance: str = "fused"
+    camera_height_m: float | None = None
+    camera: str = "P2"
+    fps: float = 10.0
+    vid_stride: int = 1
+    max_frames: int | None = None
+    save_video: bool = False
+    threads: int = 1  # onnxruntime intra-op threads per worker
+
+
+@dataclass(frozen=True)
+class InputTask:
+    """One input, as sent to a worker: everything is a plain value, so it pickles to Ray."""
+
+    rel: str
+    kind: str
+    path: str
+    calib: str | None
+    out_dir: str  # the input's own output folder, DIR/<rel>
+
+
+@dataclass
+class InputResult:
+    """What became of one input; one line of the manifest (with size and mtime added)."""
+
+    rel: str
+    status: str  # "done" or "failed" ("skipped" is written by the runner)
+    error: str = ""
+    frames: int = 0
+    boxes: int = 0
+    seconds: float = 0.0
+    closest_vehicle_m: float | None = None
+    warnings: list[str] = field(default_factory=list)
+    outputs: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class _Stats(Sink):
+    """Closest vehicle of the input, and frame progress reported every `every` frames."""
+
+    def __init__(self, report: Callable[[int], None] | None, every: int = 10) -> None:
+        self.closest = np.inf
+        self.report = report
+        self.every = every
+        self._unreported = 0
+
+    def write(self, result: FrameResult) -> None:
+        dets = result.detections
+        names = np.array([n.lower() for n in dets.names], dtype=object)
+        if len(dets) and dets.depth_m is not None:
+            vehicle = np.isin(names[dets.class_id], list(VEHICLE_NAMES))
+            depth = dets.depth_m[vehicle]
+            depth = depth[np.isfinite(depth)]
+            if depth.size:
+                self.closest = min(self.closest, float(depth.min()))
+        self._unreported += 1
+        if self.report is not None and self._unreported >= self.every:
+            self.report(self._unreported)
+            self._unreported = 0
+
+    def close(self) -> None:
+        if self.report is not None and self._unreported:
+            self.report(self._unreported)
+            self._unreported = 0
+
+
+@functools.lru_cache(maxsize=2)
+def _stages(options: DetectOptions) -> tuple:
+    """(detector, distance method) of a worker process, made once per process and options."""
+    from monodist.detector import OnnxDetector
+    from monodist.distance import get_method
+
+    detector = OnnxDetector(
+        options.model,
+        names=options.names,
+        imgsz=options.imgsz,
+        conf=options.conf,
+        iou=options.iou,
+        classes=options.classes,
+        threads=options.threads,
+    )
+    return detector, get_method(options.distance, options.camera_height_m)
+
+
+def process_input(
+    task: InputTask,
+    options: DetectOptions,
+    report: Callable[[int], None] | None = None,
+) -> InputResult:
+    """Run one input; `report(n)` is told every few frames that n more are done."""
+    start = time.perf_counter()
+    result = InputResult(rel=task.rel, status="failed")
+    out_dir = Path(task.out_dir)
+    # Temporary names carry the process id: a worker orphaned by a killed run may still be
+    # writing its own, and must not share a file with the run that resumes.
+    tag = f".{os.getpid()}{PARTIAL}"
+    _remove_stale(out_dir)
+    tmp_csv = out_dir / ("detections.csv" + tag)
+    tmp_video = out_dir / ("video" + tag)
+    try:
+        with _captured_warnings(result.warnings):
+            _run(task, options, report, result, tmp_csv, tmp_video)
+    except MonodistError as error:
+        result.error = _reason(str(error), task)
+    except Exception as error:  # one bad input never stops the run; say what it was
+        last = traceback.extract_tb(error.__traceback__)[-1]
+        result.error = f"{type(error).__name__}: {error} ({Path(last.filename).name}:{last.lineno})"
+    finally:
+        result.seconds = time.perf_counter() - start
+        if result.status != "done":
+            tmp_csv.unlink(missing_ok=True)
+        shutil.rmtree(tmp_video, ignore_errors=True)
+    return result
+
+
+def _reason(text: str, task: InputTask) -> str:
+    """The one-line reason without the input's own path (the manifest names the input)."""
+    for prefix in (task.path, task.rel):
+        if text.startswith(prefix + ": "):
+            return text[len(prefix) + 2 :]
+        if text.startswith(prefix + "/"):  # a file inside an image folder: keep its name
+            return text[len(prefix) + 1 :]
+    return text
+
+
+@contextlib.contextmanager
+def _captured_warnings(into: list[str]) -> Iterator[None]:
+    """monodist's log warnings during one input go to its result, not to the terminal; its
+    errors are the result's `error` already."""
+
+    class Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            if record.levelno < logging.ERROR:
+                into.append(record.getMessage())
+
+    logger = logging.getLogger("monodist")
+    handler, propagate = Collect(logging.WARNING), logger.propagate
+    logger.addHandler(handler)
+    logger.propagate = False
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = propagate
+
+
+def _run(
+    task: InputTask,
+    options: DetectOptions,
+    report: Callable[[int], None] | None,
+    result: InputResult,
+    tmp_csv: Path,
+    tmp_video: Path,
+) -> None:
+    from monodist import pipeline
+    from monodist.camera import CalibrationSource
+    from monodist.io.sinks import CsvSink, VideoSink
+    from monodist.io.sources import open_source
+
+    if task.kind == "empty":
+        raise MonodistError("folder holds no images or videos")
+    if task.calib is None:
+        raise MonodistError(
+            "no calibration: no calib.txt, intrinsics.json or intrinsics.yaml in its folder or "
+            "above, and no --calib"
+        )
+    calibration = CalibrationSource.from_options(
+        Path(task.calib), options.camera, None, None, None, None, None
+    )
+    detector, method = _stages(options)
+    source = open_source(
+        task.path, fps=options.fps, vid_stride=options.vid_stride, max_frames=options.max_frames
+    )
+    source.name = task.rel  # the CSV's source column: the same on every machine
+    source.stem = Path(task.rel).name if task.rel != "." else "root"
+    stats = _Stats(report)
+    sinks: list[Sink] = [CsvSink(tmp_csv), stats]
+    if options.save_video:
+        sinks.append(VideoSink(tmp_video))
+    summary = pipeline.run([source], detector, calibration, method, sinks, progress=False)
+    if summary.interrupted:
+        raise KeyboardInterrupt
+    source_report = summary.sources[0]
+    result.frames, result.boxes = source_report.frames, source_report.boxes
+    if source_report.error:
+        raise MonodistError(source_report.error)
+    if source_report.cut_short:
+        # the frames that decoded are kept, but the input is not whole: redo on --resume
+        result.warnings.append(f"cut short: {source_report.cut_short}")
+    if result.frames == 0:
+        raise MonodistError("no frame decoded")
+    closest = stats.closest
+    result.closest_vehicle_m = None if not np.isfinite(closest) else round(closest, 2)
+    _publish(tmp_csv, tmp_video, result)
+    result.status = "failed" if source_report.cut_short else "done"
+    if source_report.cut_short:
+        result.error = f"video ends early ({source_report.cut_short}); its frames are kept"
+
+
+def _remove_stale(out_dir: Path) -> None:
+    """Partial outputs of earlier, killed runs of this input."""
+    if out_dir.is_dir():
+        for stale in out_dir.glob(f"*{PARTIAL}"):
+            if stale.is_dir():
+                shutil.rmtree(stale, ignore_errors=True)
+            else:
+                stale.unlink(missing_ok=True)
+
+
+def _publish(tmp_csv: Path, tmp_video: Path, result: InputResult) -> None:
+    """Rename the finished outputs to their final names (each rename is atomic)."""
+    final_csv = tmp_csv.parent / "detections.csv"
+    if not tmp_csv.exists():  # no frame had a box: still write the header-only CSV
+        from monodist.io.sinks import CSV_HEADER
+
+        tmp_csv.parent.mkdir(parents=True, exist_ok=True)
+        tmp_csv.write_text(",".join(CSV_HEADER) + "\n", encoding="utf-8")
+    _fsync(tmp_csv)
+    os.replace(tmp_csv, final_csv)
+    result.outputs.append(final_csv.name)
+    for video in sorted(tmp_video.glob("*.mp4")) if tmp_video.is_dir() else []:
+        final_video = tmp_csv.parent / "annotated.mp4"
+        _fsync(video)
+        os.replace(video, final_video)
+        result.outputs.append(final_video.name)
+
+
+def _fsync(path: Path) -> None:
+    with path.open("rb") as f:
+        os.fsync(f.fileno())

@@ -1,0 +1,330 @@
+"""`monodist batch`: discovery, per-folder calibration, manifest and summary, resume after a real
+kill -9 and after Ctrl-C, failure reporting with bad inputs beside good ones, and the Ray engine.
+
+The archives are made here from the repository's fixture frame (small videos and image folders);
+the fake model (test_pipeline) finds the same boxes in every frame, so outputs are known and
+identical between runs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from monodist.batch.discover import discover, find_calibration
+from monodist.batch.manifest import ManifestWriter, read_manifest
+from monodist.cli import app
+from monodist.io.sinks import CSV_HEADER
+from test_pipeline import KITTI_CALIB, KITTI_PNG, small_frame, write_fake_model, write_video
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_fake_model(tmp_path_factory.mktemp("model") / "fake.onnx")
+
+
+def image_folder(folder: Path, n: int) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    frame = small_frame()
+    for i in range(n):
+        cv2.imwrite(str(folder / f"{i:06d}.png"), np.roll(frame, 3 * i, axis=1))
+    return folder
+
+
+def archive(root: Path) -> Path:
+    """cam_a/ (calib.txt): two clips and an image folder; cam_b/ (its own calib): one clip."""
+    (root / "cam_a").mkdir(parents=True)
+    shutil.copy(KITTI_CALIB, root / "cam_a" / "calib.txt")
+    write_video(root / "cam_a" / "clip1.mp4", 6)
+    write_video(root / "cam_a" / "clip2.avi", 4)
+    image_folder(root / "cam_a" / "seq", 3)
+    (root / "cam_b").mkdir()
+    shutil.copy(KITTI_CALIB, root / "cam_b" / "calib.txt")
+    write_video(root / "cam_b" / "drive.mp4", 5)
+    (root / "cam_a" / "notes.txt").write_text("not media")
+    (root / "cam_a" / ".hidden.mp4").write_bytes(b"")
+    (root / ".cache").mkdir()
+    (root / ".cache" / "x.mp4").write_bytes(b"")
+    return root
+
+
+def batch(*args: object) -> object:
+    return runner.invoke(app, ["batch", *map(str, args)])
+
+
+def lines(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def outputs(out: Path) -> dict[str, str]:
+    """Relative path -> contents of every detections.csv under out."""
+    return {
+        p.relative_to(out).as_posix(): p.read_text() for p in sorted(out.rglob("detections.csv"))
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# discovery and calibration
+
+
+def test_discovery_is_recursive_stable_and_counts_what_it_skips(tmp_path: Path) -> None:
+    root = archive(tmp_path / "archive")
+    found = discover(root)
+    assert [(i.rel, i.kind) for i in found.inputs] == [
+        ("cam_a/clip1.mp4", "video"),
+        ("cam_a/clip2.avi", "video"),
+        ("cam_a/seq", "images"),
+        ("cam_b/drive.mp4", "video"),
+    ]
+    assert len(found.inputs[2].files) == 3
+    assert (found.hidden, found.other_files, found.calib_files) == (2, 1, 2)
+    assert [i.rel for i in discover(root).inputs] == [i.rel for i in found.inputs]
+
+
+def test_calibration_is_the_nearest_file_up_the_tree(tmp_path: Path) -> None:
+    root = tmp_path / "archive"
+    (root / "fleet" / "cam1" / "day1").mkdir(parents=True)
+    (root / "fleet" / "cam2").mkdir(parents=True)
+    shutil.copy(KITTI_CALIB, root / "fleet" / "cam1" / "calib.txt")
+    (root / "intrinsics.json").write_text('{"K": [[700, 0, 155], [0, 700, 47], [0, 0, 1]]}')
+    write_video(root / "fleet" / "cam1" / "day1" / "a.mp4", 2)
+    write_video(root / "fleet" / "cam2" / "b.mp4", 2)
+    write_video(root / "fleet" / "cam2" / "c.mp4", 2)
+    (root / "fleet" / "cam2" / "c.intrinsics.json").write_text(
+        (root / "intrinsics.json").read_text()
+    )
+    by_rel = {i.rel: i.calib for i in discover(root).inputs}
+    assert by_rel["fleet/cam1/day1/a.mp4"] == (root / "fleet" / "cam1" / "calib.txt").resolve()
+    assert by_rel["fleet/cam2/b.mp4"] == (root / "intrinsics.json").resolve()
+    assert by_rel["fleet/cam2/c.mp4"] == root / "fleet" / "cam2" / "c.intrinsics.json"
+    lonely = tmp_path / "lonely"
+    lonely.mkdir()
+    write_video(lonely / "x.mp4", 2)
+    assert find_calibration(discover(lonely).inputs[0], lonely) is None
+    # --calib wins everywhere
+    assert {i.calib for i in discover(root, calib=KITTI_CALIB).inputs} == {KITTI_CALIB}
+
+
+# ---------------------------------------------------------------------------------------------
+# a run: outputs, manifest, summary
+
+
+def test_run_writes_mirrored_outputs_manifest_and_summary(tmp_path: Path, model: Path) -> None:
+    root = archive(tmp_path / "archive")
+    out = tmp_path / "out"
+    result = batch(root, "--out", out, "--model", model, "--workers", "2", "-q")
+    assert result.exit_code == 0, result.output
+    assert set(outputs(out)) == {
+        "cam_a/clip1.mp4/detections.csv",
+        "cam_a/clip2.avi/detections.csv",
+        "cam_a/seq/detections.csv",
+        "cam_b/drive.mp4/detections.csv",
+    }
+    with (out / "cam_a" / "clip1.mp4" / "detections.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == CSV_HEADER  # detect's columns
+    assert len(rows) == 6 * 2 and {r["source"] for r in rows} == {"cam_a/clip1.mp4"}
+    entries = lines(out / "manifest.jsonl")
+    assert sorted(e["path"] for e in entries) == sorted(
+        ["cam_a/clip1.mp4", "cam_a/clip2.avi", "cam_a/seq", "cam_b/drive.mp4"]
+    )
+    first = next(e for e in entries if e["path"] == "cam_a/clip1.mp4")
+    assert first["status"] == "done" and first["frames"] == 6 and first["boxes"] == 12
+    assert first["size"] == (root / "cam_a" / "clip1.mp4").stat().st_size
+    assert first["outputs"] == ["cam_a/clip1.mp4/detections.csv"]
+    assert {"mtime", "seconds", "error"} <= set(first)
+    with (out / "summary.csv").open(newline="") as f:
+        summary = list(csv.DictReader(f))
+    assert [r["path"] for r in summary] == sorted(r["path"] for r in summary)  # discovery order
+    assert all(r["status"] == "done" and float(r["closest_vehicle_m"]) > 0 for r in summary)
+    assert not list(out.rglob("*.partial"))
+
+
+def test_resume_skips_done_inputs_and_redoes_changed_ones(tmp_path: Path, model: Path) -> None:
+    root = archive(tmp_path / "archive")
+    out = tmp_path / "out"
+    assert batch(root, "--out", out, "--model", model, "--workers", "1", "-q").exit_code == 0
+    refused = batch(root, "--out", out, "--model", model, "-q")
+    assert refused.exit_code == 2 and "--resume" in refused.stderr
+    clip = root / "cam_b" / "drive.mp4"
+    os.utime(clip, (time.time() + 10, time.time() + 10))
+    again = batch(root, "--out", out, "--model", model, "--workers", "1", "--resume")
+    assert again.exit_code == 0
+    assert "1 done, 0 failed, 3 skipped" in again.stdout
+    latest = read_manifest(out)
+    assert latest["cam_b/drive.mp4"]["status"] == "done"
+    assert latest["cam_a/seq"]["status"] == "skipped" and latest["cam_a/seq"]["frames"] == 3
+
+
+# ---------------------------------------------------------------------------------------------
+# crash safety: a real kill -9 and a real Ctrl-C, then --resume, against a clean run
+
+
+def big_archive(root: Path, n: int = 12) -> Path:
+    root.mkdir(parents=True)
+    shutil.copy(KITTI_CALIB, root / "calib.txt")
+    frame = cv2.imread(str(KITTI_PNG))
+    for k in range(n):
+        path = root / f"clip{k:02d}.avi"
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (1242, 375))
+        for i in range(25):
+            writer.write(np.roll(frame, 7 * i + k, axis=1))
+        writer.release()
+    return root
+
+
+def start_batch(root: Path, out: Path, model: Path, *extra: str) -> subprocess.Popen:
+    command = [sys.executable, "-m", "monodist", "batch", str(root), "--out", str(out)]
+    command += ["--model", str(model), "--workers", "1", "--threads", "1", "-q", *extra]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for_lines(out: Path, n: int, process: subprocess.Popen, timeout: float = 60) -> None:
+    manifest = out / "manifest.jsonl"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if manifest.is_file() and manifest.read_text().count("\n") >= n:
+            return
+        assert process.poll() is None, "the run ended before it could be interrupted"
+        time.sleep(0.01)
+    raise AssertionError("no progress")
+
+
+@pytest.mark.parametrize("how", ["kill -9", "ctrl-c"])
+def test_resume_after_a_real_interruption_equals_a_clean_run(
+    tmp_path: Path, model: Path, how: str
+) -> None:
+    root = big_archive(tmp_path / "archive")
+    clean = tmp_path / "clean"
+    assert start_batch(root, clean, model).wait(timeout=300) == 0
+
+    out = tmp_path / "out"
+    process = start_batch(root, out, model)
+    wait_for_lines(out, 2, process)
+    if how == "kill -9":
+        process.kill()
+        assert process.wait(timeout=30) == -signal.SIGKILL
+    else:
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=60) == 130
+    done_before = len(lines(out / "manifest.jsonl"))
+    assert 2 <= done_before < 12  # really interrupted mid-run
+
+    resumed = start_batch(root, out, model, "--resume")
+    assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
+    entries = lines(out / "manifest.jsonl")
+    redone = [e for e in entries[done_before:] if e["status"] == "done"]
+    assert len(redone) == 12 - done_before  # exactly the unfinished inputs
+    assert outputs(out) == outputs(clean)
+    assert not list(out.rglob("*.partial"))
+    with (out / "summary.csv").open(newline="") as f:
+        assert len(list(csv.DictReader(f))) == 12
+
+
+def test_a_line_cut_by_a_kill_is_dropped(tmp_path: Path) -> None:
+    (tmp_path / "manifest.jsonl").write_text('{"path": "a", "status": "done"}\n{"path": "b", "st')
+    assert set(read_manifest(tmp_path)) == {"a"}
+    with ManifestWriter(tmp_path) as writer:
+        writer.append({"path": "c", "status": "done"})
+    assert [e["path"] for e in lines(tmp_path / "manifest.jsonl")] == ["a", "c"]
+
+
+# ---------------------------------------------------------------------------------------------
+# bad input: each one failed with a reason, the good ones beside it done in full
+
+
+def test_bad_inputs_fail_one_by_one(tmp_path: Path, model: Path) -> None:
+    root = tmp_path / "archive"
+    root.mkdir()
+    shutil.copy(KITTI_CALIB, root / "calib.txt")
+    write_video(root / "good.mp4", 5)
+    image_folder(root / "good_seq", 2)
+    (root / "empty.mp4").write_bytes(b"")
+    (root / "text.mp4").write_text("this is not a video\n" * 50)
+    full = write_video(tmp_path / "full.mp4", 30).read_bytes()
+    (root / "truncated.mp4").write_bytes(full[: len(full) // 2])
+    (root / "noise").mkdir()
+    (root / "noise" / "000000.png").write_bytes(np.random.default_rng(0).bytes(3000))
+    (root / "nothing").mkdir()
+    (root / "nothing" / "readme.txt").write_text("no media here")
+    (root / "uncalibrated").mkdir()
+    write_video(root / "uncalibrated" / "x.mp4", 2)
+    (root / "uncalibrated" / "intrinsics.json").write_text("{broken")
+
+    out = tmp_path / "out"
+    result = batch(root, "--out", out, "--model", model, "--workers", "2")
+    assert result.exit_code == 1, result.output
+    latest = read_manifest(out)
+    assert latest["good.mp4"]["status"] == "done" and latest["good.mp4"]["frames"] == 5
+    assert latest["good_seq"]["status"] == "done" and latest["good_seq"]["frames"] == 2
+    failed = {rel: e["error"] for rel, e in latest.items() if e["status"] == "failed"}
+    assert set(failed) == {
+        "empty.mp4", "text.mp4", "truncated.mp4", "noise", "nothing", "uncalibrated/x.mp4"
+    }  # fmt: skip
+    assert "empty" in failed["empty.mp4"]
+    assert "no images or videos" in failed["nothing"]
+    assert "000000.png" in failed["noise"]
+    assert "intrinsics.json" in failed["uncalibrated/x.mp4"]
+    for reason in failed.values():
+        assert reason and "\n" not in reason and "Traceback" not in reason
+    table = result.stderr
+    assert "failed input" in table and all(rel in table for rel in failed)
+    assert "2 done, 6 failed" in result.stdout
+    assert len(outputs(out)) == 2  # no CSV for a failed input
+
+
+def test_no_calibration_anywhere(tmp_path: Path, model: Path) -> None:
+    root = tmp_path / "archive"
+    root.mkdir()
+    write_video(root / "a.mp4", 2)
+    result = batch(root, "--out", tmp_path / "out", "--model", model, "--workers", "1")
+    assert result.exit_code == 1
+    assert "no calibration" in read_manifest(tmp_path / "out")["a.mp4"]["error"]
+
+
+def test_bad_arguments_are_one_line_errors(tmp_path: Path, model: Path) -> None:
+    missing = batch(tmp_path / "nope", "--out", tmp_path / "out", "--model", model)
+    assert missing.exit_code == 2 and "archive folder not found" in missing.stderr
+    (tmp_path / "a").mkdir()
+    inside = batch(tmp_path / "a", "--out", tmp_path / "a" / "out", "--model", model)
+    assert inside.exit_code == 2 and "inside the archive" in inside.stderr
+    bad_calib = tmp_path / "bad.txt"
+    bad_calib.write_text("nothing")
+    result = batch(tmp_path / "a", "--out", tmp_path / "o", "--model", model, "--calib", bad_calib)
+    assert result.exit_code == 2 and "bad.txt" in result.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# Ray
+
+
+def test_ray_engine_equals_the_local_engine(tmp_path: Path, model: Path) -> None:
+    pytest.importorskip("ray")
+    root = archive(tmp_path / "archive")
+    local, ray_out = tmp_path / "local", tmp_path / "ray"
+    args = ("--model", model, "--workers", "2", "--threads", "1", "-q")
+    assert batch(root, "--out", local, *args).exit_code == 0
+    result = batch(root, "--out", ray_out, "--engine", "ray", *args)
+    assert result.exit_code == 0, result.output
+    assert outputs(ray_out) == outputs(local) and len(outputs(local)) == 4
+
+    def strip(entry: dict) -> dict:
+        return {k: v for k, v in entry.items() if k != "seconds"}
+
+    assert {k: strip(v) for k, v in read_manifest(ray_out).items()} == {
+        k: strip(v) for k, v in read_manifest(local).items()
+    }
