@@ -24,7 +24,10 @@ from monodist.io.sinks import (
 )
 from monodist.io.sources import Frame, ImageSequenceSource, ImageSource
 
-HEADER = "source,frame,time_s,class,score,x1,y1,x2,y2,distance_m,depth_m,lateral_m,method,truncated"
+HEADER = (
+    "source,frame,time_s,class,score,x1,y1,x2,y2,distance_m,depth_m,lateral_m,method,truncated,"
+    "track_id,depth_smooth_m,closing_speed_mps,ttc_s,in_path,warning"
+)
 NAMES = ("Car", "Van")
 
 
@@ -63,6 +66,9 @@ def read_rows(path: Path) -> list[dict[str, str]]:
 # CSV
 
 
+TRACK_FIELDS = ("track_id", "depth_smooth_m", "closing_speed_mps", "ttc_s", "in_path", "warning")
+
+
 def test_csv_header_and_rows(tmp_path: Path) -> None:
     assert ",".join(CSV_HEADER) == HEADER
     path = tmp_path / "out" / "detections.csv"
@@ -90,6 +96,7 @@ def test_csv_header_and_rows(tmp_path: Path) -> None:
         "lateral_m": "-2.00",
         "method": "pinhole",
         "truncated": "0",
+        **dict.fromkeys(TRACK_FIELDS, ""),  # no tracking in this run: empty, not made up
     }
     # NaN distances are empty fields; truncated is 0/1.
     assert (rows[1]["class"], rows[1]["distance_m"], rows[1]["depth_m"]) == ("Van", "", "")
@@ -234,3 +241,20 @@ def test_annotate_tiny_and_empty_frames() -> None:
     assert annotator.annotate(tiny, box).shape == (1, 1, 3)
     frame = np.zeros((50, 50, 3), np.uint8)
     np.testing.assert_array_equal(annotator.annotate(frame, Detections.empty(NAMES)), frame)
+
+
+def test_csv_track_columns(tmp_path: Path) -> None:
+    path = tmp_path / "detections.csv"
+    dets = detections().with_data(
+        track_id=np.array([3, -1]),
+        depth_smooth_m=np.array([11.876, np.nan]),
+        closing_speed_mps=np.array([2.5, np.nan]),
+        ttc_s=np.array([4.75, np.nan]),
+        in_path=np.array([True, False]),
+        warning=np.array([1, 0]),
+    )
+    with CsvSink(path) as sink:
+        sink.write(result(sequence(), 0, dets))
+    rows = read_rows(path)
+    assert [rows[0][k] for k in TRACK_FIELDS] == ["3", "11.88", "2.50", "4.75", "1", "caution"]
+    assert [rows[1][k] for k in TRACK_FIELDS] == ["", "", "", "", "0", "none"]

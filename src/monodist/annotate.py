@@ -3,8 +3,11 @@
 `BoxAnnotator` is configured once and then `annotate(frame, detections) -> frame` (a new array;
 the input is never drawn on). Each box is coloured by its distance, red when near through
 yellow to green when far, grey when the distance is unknown; its label reads
-"car 0.87 12.3 m". Line width and font size follow the frame size, so labels stay readable on
-a 1242x375 KITTI frame and on a 1920x1080 dashcam frame alike.
+"car 0.87 12.3 m". With tracking, the label starts with the track id and ends with the time to
+collision ("#4 car 0.87 12.3 m TTC 3.1 s"); an in-path vehicle in `caution` is drawn orange and
+in `danger` red and thicker, and a danger puts a red banner across the top of the frame. Line
+width and font size follow the frame size, so labels stay readable on a 1242x375 KITTI frame and
+on a 1920x1080 dashcam frame alike.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from monodist.detections import Detections
 
 Color = tuple[int, int, int]  # B, G, R
 UNKNOWN_COLOR: Color = (160, 160, 160)
+WARNING_COLORS: dict[int, Color] = {1: (0, 165, 255), 2: (0, 0, 255)}  # caution orange, danger red
 
 
 def distance_color(distance_m: float, near_m: float = 5.0, far_m: float = 50.0) -> Color:
@@ -40,13 +44,22 @@ def _text_color(background: Color) -> Color:
     return (0, 0, 0) if luma > 110 else (255, 255, 255)
 
 
-def box_label(name: str, score: float, distance_m: float, track_id: int | None = None) -> str:
-    """'car 0.87 12.3 m' ('car 0.87' without a distance; '#4 car ...' with a track id)."""
+def box_label(
+    name: str,
+    score: float,
+    distance_m: float,
+    track_id: int | None = None,
+    ttc_s: float = math.nan,
+) -> str:
+    """'car 0.87 12.3 m' ('car 0.87' without a distance; '#4 car ...' with a track id;
+    '... TTC 3.1 s' with a time to collision)."""
     label = f"{name} {score:.2f}"
     if math.isfinite(distance_m):
         label += f" {distance_m:.1f} m"
     if track_id is not None and track_id >= 0:
         label = f"#{track_id} {label}"
+    if math.isfinite(ttc_s):
+        label += f" TTC {ttc_s:.1f} s"
     return label
 
 
@@ -90,18 +103,22 @@ class BoxAnnotator:
         font = cv2.FONT_HERSHEY_SIMPLEX
         text_thickness = max(1, thickness - 1)
         track_ids = detections.data.get("track_id")
+        warning = detections.data.get("warning", np.zeros(len(detections), np.int64))
+        ttc = detections.data.get("ttc_s", np.full(len(detections), np.nan))
         # Draw far boxes first so near ones (which matter more) end up on top.
         order = np.argsort(-np.nan_to_num(detections.distance_m, nan=np.inf), kind="stable")
         for i in order:
             x1, y1, x2, y2 = (round(float(v)) for v in detections.xyxy[i])
             distance = float(detections.distance_m[i])
-            color = distance_color(distance, self.near_m, self.far_m)
-            cv2.rectangle(scene, (x1, y1), (x2, y2), color, thickness)  # axis-aligned: no AA
+            level = int(warning[i])
+            color = WARNING_COLORS.get(level) or distance_color(distance, self.near_m, self.far_m)
+            line = thickness * (2 if level == 2 else 1)
+            cv2.rectangle(scene, (x1, y1), (x2, y2), color, line)  # axis-aligned: no AA
             if not self.labels:
                 continue
             track = None if track_ids is None else int(track_ids[i])
             name = detections.names[detections.class_id[i]]
-            label = box_label(name, float(detections.score[i]), distance, track)
+            label = box_label(name, float(detections.score[i]), distance, track, float(ttc[i]))
             (tw, th), baseline = cv2.getTextSize(label, font, font_scale, text_thickness)
             pad = max(1, thickness)
             box_h = th + baseline + 2 * pad
@@ -119,6 +136,28 @@ class BoxAnnotator:
                 text_thickness,
                 cv2.LINE_AA,
             )
+        danger = warning == 2
+        if danger.any():
+            self._banner(scene, float(np.nanmin(np.where(danger, ttc, np.nan))), font_scale)
         return scene
+
+    def _banner(self, scene: np.ndarray, ttc_s: float, font_scale: float) -> None:
+        """A red band across the top: 'COLLISION WARNING  TTC 1.8 s'."""
+        import cv2
+
+        text = "COLLISION WARNING" + (f"  TTC {ttc_s:.1f} s" if math.isfinite(ttc_s) else "")
+        scale = font_scale * 1.4
+        weight = max(2, round(scale * 2))
+        (tw, th), baseline = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, weight)
+        band = th + baseline + 2 * max(4, th // 3)
+        overlay = scene.copy()
+        cv2.rectangle(overlay, (0, 0), (scene.shape[1], band), WARNING_COLORS[2], -1)
+        cv2.addWeighted(overlay, 0.75, scene, 0.25, 0, dst=scene)
+        x = max(0, (scene.shape[1] - tw) // 2)
+        y = (band + th) // 2
+        white = (255, 255, 255)
+        cv2.putText(
+            scene, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, scale, white, weight, cv2.LINE_AA
+        )
 
     __call__ = annotate

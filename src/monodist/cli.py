@@ -22,12 +22,15 @@ import traceback
 from collections.abc import Iterator, Sequence
 from enum import Enum, StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from monodist.distance import available_methods
 from monodist.errors import MonodistError
+
+if TYPE_CHECKING:
+    from monodist.track.stage import TrackingOptions
 
 app = typer.Typer(
     name="monodist",
@@ -85,6 +88,25 @@ CameraHeightOpt = Annotated[
         help="Camera height above the road in metres, for the ground and fused methods. "
         "Default: KITTI's 1.65.",
         show_default=False,
+    ),
+]
+TrackOpt = Annotated[
+    bool,
+    typer.Option(
+        "--track/--no-track",
+        help="Track boxes through videos and image sequences: ids, smoothed depth, closing "
+        "speed, time to collision, forward-collision warnings.",
+    ),
+]
+LaneOpt = Annotated[
+    float, typer.Option(min=0.01, help="In the ego path within this lateral offset (m).")
+]
+TtcCautionOpt = Annotated[float, typer.Option(min=0.01, help="Caution below this TTC (s).")]
+TtcDangerOpt = Annotated[float, typer.Option(min=0.01, help="Danger below this TTC (s).")]
+MinDistanceOpt = Annotated[
+    float,
+    typer.Option(
+        min=0.0, help="Caution for an in-path vehicle nearer than this (m), not receding."
     ),
 ]
 DeviceOpt = Annotated[Device, typer.Option(help="Run the model on cpu, cuda or auto.")]
@@ -156,6 +178,17 @@ def _quiet_opencv() -> None:
     itself, in one line. Must be set before OpenCV opens its first video."""
     os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+
+
+def _tracking_options(
+    lane_half_width: float, ttc_caution: float, ttc_danger: float, min_distance: float
+) -> TrackingOptions:
+    from monodist.track.stage import TrackingOptions
+    from monodist.track.warning import WarningConfig
+
+    return TrackingOptions(
+        warning=WarningConfig(lane_half_width, ttc_caution, ttc_danger, min_distance)
+    )
 
 
 def _split_classes(value: str | None) -> list[str] | None:
@@ -248,6 +281,11 @@ def detect(
         int | None,
         typer.Option(min=1, help="Stop each source after N frames.", show_default=False),
     ] = None,
+    track: TrackOpt = True,
+    lane_half_width: LaneOpt = 1.8,
+    ttc_caution: TtcCautionOpt = 4.0,
+    ttc_danger: TtcDangerOpt = 2.0,
+    min_distance: MinDistanceOpt = 5.0,
     quiet: QuietOpt = False,
     debug: DebugOpt = False,
 ) -> None:
@@ -288,6 +326,11 @@ def detect(
             threads=threads,
             device=device.value,
         )
+        tracking = (
+            _tracking_options(lane_half_width, ttc_caution, ttc_danger, min_distance)
+            if track
+            else None
+        )
         summary = pipeline.run(
             sources,
             detector,
@@ -298,6 +341,7 @@ def detect(
             fps=fps,
             vid_stride=vid_stride,
             max_frames=max_frames,
+            tracking=tracking,
         )
         if summary.frames == 0 and summary.failed and not summary.interrupted:
             raise typer.Exit(summary.exit_code)  # each failure has been printed already
@@ -385,6 +429,11 @@ def batch(
         int | None,
         typer.Option(min=1, help="Stop each input after N frames.", show_default=False),
     ] = None,
+    track: TrackOpt = True,
+    lane_half_width: LaneOpt = 1.8,
+    ttc_caution: TtcCautionOpt = 4.0,
+    ttc_danger: TtcDangerOpt = 2.0,
+    min_distance: MinDistanceOpt = 5.0,
     quiet: QuietOpt = False,
     debug: DebugOpt = False,
 ) -> None:
@@ -422,6 +471,11 @@ def batch(
             max_frames=max_frames,
             save_video=save_video,
             threads=threads or max(1, cores // n_workers),
+            tracking=(
+                _tracking_options(lane_half_width, ttc_caution, ttc_danger, min_distance)
+                if track
+                else None
+            ),
         )
         if calib is not None:
             from monodist.camera import load_calib

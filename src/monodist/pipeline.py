@@ -3,6 +3,7 @@
     for each source, for each frame:
         frame, intrinsics = calibration.prepare_frame(frame)    # undistorted if calibrated so
         detections = distance(detector(frame), intrinsics, (w, h))
+        detections = tracking(detections, frame.time_s)          # videos and image sequences
         every sink writes (frame, detections)
 
 What can go wrong, and what happens:
@@ -23,7 +24,7 @@ import contextlib
 import dataclasses
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
@@ -39,6 +40,7 @@ from monodist.io.sources import DEFAULT_FPS, Frame, FrameSource, open_source
 
 if TYPE_CHECKING:
     from monodist.camera import CalibrationSource
+    from monodist.track.stage import TrackingOptions
 
 _log = logging.getLogger(__name__)
 
@@ -141,6 +143,7 @@ class _Stages:
     sinks: Sequence[Sink]
     annotator: BoxAnnotator | None  # None when no sink wants annotated frames
     progress: bool
+    tracking: TrackingOptions | None = None  # None: no tracking
 
 
 def run(
@@ -155,18 +158,21 @@ def run(
     fps: float = DEFAULT_FPS,
     vid_stride: int = 1,
     max_frames: int | None = None,
+    tracking: TrackingOptions | None = None,
 ) -> RunSummary:
     """Detect and measure every frame of every source, feeding the results to `sinks`.
 
     sources: paths as given on the command line (opened here with `fps`, `vid_stride`,
-    `max_frames`) or FrameSource objects. The sinks are entered and closed here. Raises
+    `max_frames`) or FrameSource objects. The sinks are entered and closed here. tracking:
+    track boxes through each video and image sequence (not single images), with a fresh
+    tracker per source; None leaves the track fields empty. Raises
     MonodistError only when the calibration fails on the run's first frame (before any output);
     every other input problem is recorded per source in the returned summary (see the module
     docstring).
     """
     draw = any(sink.needs_annotated for sink in sinks)
     annotator = (annotator or BoxAnnotator()) if draw else None
-    stages = _Stages(detector, calibration, distance, sinks, annotator, progress)
+    stages = _Stages(detector, calibration, distance, sinks, annotator, progress, tracking)
     summary = RunSummary()
     used_stems: set[str] = set()
     start = time.perf_counter()
@@ -212,9 +218,15 @@ def _run_source(
         bar = tqdm(total=total, desc=report.stem, unit="frame", leave=False, dynamic_ncols=True)
     for sink in stages.sinks:
         sink.begin_source(source, report.stem)
+    track = None
+    if stages.tracking is not None and source.kind != "image":
+        from monodist.track.stage import TrackingStage
+
+        track = TrackingStage(stages.tracking, source.output_fps)
     try:
         for frame in source:
-            result = _process(frame, source, report.stem, stages, first=summary.frames == 0)
+            first = summary.frames == 0
+            result = _process(frame, source, report.stem, stages, track, first=first)
             for sink in stages.sinks:
                 sink.write(result)
             report.frames += 1
@@ -231,7 +243,13 @@ def _run_source(
 
 
 def _process(
-    frame: Frame, source: FrameSource, stem: str, stages: _Stages, *, first: bool
+    frame: Frame,
+    source: FrameSource,
+    stem: str,
+    stages: _Stages,
+    track: Callable[[Detections, float], Detections] | None,
+    *,
+    first: bool,
 ) -> FrameResult:
     """One frame through undistortion, detection, distance and annotation."""
     try:
@@ -242,6 +260,8 @@ def _process(
         raise
     h, w = image.shape[:2]
     detections = stages.distance(stages.detector(image), intrinsics, (w, h))
+    if track is not None:
+        detections = track(detections, frame.time_s)
     annotated = None if stages.annotator is None else stages.annotator.annotate(image, detections)
     if image is not frame.image:  # sinks see the frame the detector saw
         frame = dataclasses.replace(frame, image=image)

@@ -23,7 +23,8 @@ _log = logging.getLogger(__name__)
 MANIFEST = "manifest.jsonl"
 SUMMARY = "summary.csv"
 SUMMARY_COLUMNS = (
-    "path", "status", "frames", "boxes", "closest_vehicle_m", "seconds", "warnings", "error",
+    "path", "status", "frames", "boxes", "closest_vehicle_m", "collision_warnings", "min_ttc_s",
+    "seconds", "warnings", "error",
 )  # fmt: skip
 COMPLETE = ("done", "skipped")  # statuses --resume does not redo
 
@@ -83,6 +84,10 @@ class ManifestWriter:
         self.close()
 
 
+def _metres(value: float | None) -> str:
+    return "" if value is None else f"{value:.2f}"
+
+
 def write_summary(out: Path, entries: Iterable[dict]) -> Path:
     """DIR/summary.csv, one row per input in the order given, written whole then renamed."""
     path = Path(out) / SUMMARY
@@ -91,14 +96,15 @@ def write_summary(out: Path, entries: Iterable[dict]) -> Path:
         writer = csv.writer(f)
         writer.writerow(SUMMARY_COLUMNS)
         for e in entries:
-            closest = e.get("closest_vehicle_m")
             writer.writerow(
                 [
                     e["path"],
                     e["status"],
                     e.get("frames", 0),
                     e.get("boxes", 0),
-                    "" if closest is None else f"{closest:.2f}",
+                    _metres(e.get("closest_vehicle_m")),
+                    e.get("collision_warnings", 0),
+                    _metres(e.get("min_ttc_s")),
                     f"{e.get('seconds', 0.0):.2f}",
                     "; ".join(e.get("warnings", [])),
                     e.get("error", ""),

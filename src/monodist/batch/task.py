@@ -24,6 +24,7 @@ import numpy as np
 
 from monodist.errors import MonodistError
 from monodist.io.sinks import FrameResult, Sink
+from monodist.track.stage import TrackingOptions
 
 # Classes whose nearest box is the summary's "closest vehicle" (KITTI and COCO names).
 VEHICLE_NAMES = frozenset({"car", "van", "truck", "bus"})
@@ -48,6 +49,7 @@ class DetectOptions:
     max_frames: int | None = None
     save_video: bool = False
     threads: int = 1  # onnxruntime intra-op threads per worker
+    tracking: TrackingOptions | None = None
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,8 @@ class InputResult:
     boxes: int = 0
     seconds: float = 0.0
     closest_vehicle_m: float | None = None
+    collision_warnings: int = 0  # a track entering caution or danger
+    min_ttc_s: float | None = None  # of in-path vehicles
     warnings: list[str] = field(default_factory=list)
     outputs: list[str] = field(default_factory=list)
 
@@ -80,10 +84,14 @@ class InputResult:
 
 
 class _Stats(Sink):
-    """Closest vehicle of the input, and frame progress reported every `every` frames."""
+    """Closest vehicle, collision warnings and the lowest TTC of the input, and frame progress
+    reported every `every` frames."""
 
     def __init__(self, report: Callable[[int], None] | None, every: int = 10) -> None:
         self.closest = np.inf
+        self.min_ttc = np.inf
+        self.warnings = 0
+        self._level: dict[int, int] = {}  # track id -> its warning level in the last frame
         self.report = report
         self.every = every
         self._unreported = 0
@@ -97,6 +105,16 @@ class _Stats(Sink):
             depth = depth[np.isfinite(depth)]
             if depth.size:
                 self.closest = min(self.closest, float(depth.min()))
+        if "warning" in dets.data:
+            ttc = dets.data["ttc_s"][dets.data["in_path"]]
+            ttc = ttc[np.isfinite(ttc)]
+            if ttc.size:
+                self.min_ttc = min(self.min_ttc, float(ttc.min()))
+            for track, level in zip(dets.data["track_id"], dets.data["warning"], strict=True):
+                if track >= 0:
+                    if level > 0 and self._level.get(int(track), 0) == 0:
+                        self.warnings += 1
+                    self._level[int(track)] = int(level)
         self._unreported += 1
         if self.report is not None and self._unreported >= self.every:
             self.report(self._unreported)
@@ -221,7 +239,9 @@ def _run(
     sinks: list[Sink] = [CsvSink(tmp_csv), stats]
     if options.save_video:
         sinks.append(VideoSink(tmp_video))
-    summary = pipeline.run([source], detector, calibration, method, sinks, progress=False)
+    summary = pipeline.run(
+        [source], detector, calibration, method, sinks, progress=False, tracking=options.tracking
+    )
     if summary.interrupted:
         raise KeyboardInterrupt
     source_report = summary.sources[0]
@@ -233,12 +253,17 @@ def _run(
         result.warnings.append(f"cut short: {source_report.cut_short}")
     if result.frames == 0:
         raise MonodistError("no frame decoded")
-    closest = stats.closest
-    result.closest_vehicle_m = None if not np.isfinite(closest) else round(closest, 2)
+    result.closest_vehicle_m = _rounded(stats.closest)
+    result.min_ttc_s = _rounded(stats.min_ttc)
+    result.collision_warnings = stats.warnings
     _publish(tmp_csv, tmp_video, result)
     result.status = "failed" if source_report.cut_short else "done"
     if source_report.cut_short:
         result.error = f"video ends early ({source_report.cut_short}); its frames are kept"
+
+
+def _rounded(value: float) -> float | None:
+    return round(value, 2) if np.isfinite(value) else None
 
 
 def _remove_stale(out_dir: Path) -> None:

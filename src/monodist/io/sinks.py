@@ -113,9 +113,9 @@ def _field(name: str, decimals: int) -> Callable[[FrameResult, int], str]:
     return lambda r, i: fmt(getattr(r.detections, name)[i])
 
 
-# The fixed leading columns of detections.csv. Later features add columns by appending Column
-# entries (e.g. Column("track_id", ...)) to a CsvSink's `columns`; these first ones never change.
-CSV_COLUMNS: tuple[Column, ...] = (
+# The leading columns of detections.csv, the same since the first release; later features append
+# theirs after them, so a reader of the old columns keeps working.
+DETECT_COLUMNS: tuple[Column, ...] = (
     Column("source", lambda r, i: r.source.name),
     Column("frame", lambda r, i: str(r.frame.index)),
     Column("time_s", lambda r, i: _fmt(3)(r.frame.time_s)),
@@ -131,6 +131,38 @@ CSV_COLUMNS: tuple[Column, ...] = (
     Column("method", lambda r, i: r.detections.method),
     Column("truncated", lambda r, i: str(int(r.detections.truncated[i]))),
 )
+
+
+def _data(name: str, fmt: Callable[[float], str]) -> Callable[[FrameResult, int], str]:
+    """A per-box array of Detections.data, empty where the run did not fill it."""
+
+    def value(r: FrameResult, i: int) -> str:
+        arr = r.detections.data.get(name)
+        return "" if arr is None else fmt(arr[i])
+
+    return value
+
+
+def _track_id(v: float) -> str:
+    return str(int(v)) if v >= 0 else ""
+
+
+def _warning(v: float) -> str:
+    from monodist.track.warning import LEVELS
+
+    return LEVELS[int(v)]
+
+
+# Tracking and collision warning (videos and image sequences with tracking on; empty otherwise).
+TRACK_COLUMNS: tuple[Column, ...] = (
+    Column("track_id", _data("track_id", _track_id)),
+    Column("depth_smooth_m", _data("depth_smooth_m", _fmt(2))),
+    Column("closing_speed_mps", _data("closing_speed_mps", _fmt(2))),
+    Column("ttc_s", _data("ttc_s", _fmt(2))),
+    Column("in_path", _data("in_path", lambda v: str(int(v)))),
+    Column("warning", _data("warning", _warning)),
+)
+CSV_COLUMNS: tuple[Column, ...] = DETECT_COLUMNS + TRACK_COLUMNS
 CSV_HEADER: tuple[str, ...] = tuple(c.name for c in CSV_COLUMNS)
 
 

@@ -1,0 +1,113 @@
+"""Multi-object tracking metrics: MOTA and ID switches (CLEAR MOT) and IDF1.
+
+- CLEAR MOT (Bernardin & Stiefelhagen, 2008): per frame, a ground-truth object keeps the track
+  it was matched to last if they still overlap (IoU >= threshold); the others are matched
+  optimally. A match to another track than the object's previous one is an ID switch.
+  MOTA = 1 - (misses + false positives + ID switches) / ground-truth boxes.
+- IDF1 (Ristani et al., 2016): the one-to-one assignment of ground-truth trajectories to tracks
+  that maximises the frames where the two overlap (IDTP); IDF1 = 2 IDTP / (GT boxes + track
+  boxes). It rewards keeping one id per object for the whole sequence.
+
+Written here with scipy's assignment solver: motmetrics, the usual package, calls numpy
+functions removed in numpy 2.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from monodist.ap import box_iou
+
+
+@dataclass
+class MotAccumulator:
+    """Feed one frame at a time with `update`; read `summary()` at the end of a sequence (or of
+    several: ids are taken as given, so give each sequence its own id space)."""
+
+    iou_threshold: float = 0.5
+    n_gt: int = 0
+    n_hyp: int = 0
+    misses: int = 0
+    false_positives: int = 0
+    switches: int = 0
+    matches: int = 0
+    _last_match: dict = field(default_factory=dict)  # gt id -> hyp id last matched
+    _overlap: dict = field(default_factory=lambda: defaultdict(int))  # (gt, hyp) -> frames
+    _gt_len: dict = field(default_factory=lambda: defaultdict(int))
+    _hyp_len: dict = field(default_factory=lambda: defaultdict(int))
+
+    def update(
+        self,
+        gt_ids: list,
+        gt_xyxy: np.ndarray,
+        hyp_ids: list,
+        hyp_xyxy: np.ndarray,
+    ) -> None:
+        gt_ids, hyp_ids = list(gt_ids), list(hyp_ids)
+        iou = box_iou(gt_xyxy, hyp_xyxy) if gt_ids and hyp_ids else np.zeros((len(gt_ids), 0))
+        ok = iou >= self.iou_threshold
+        self.n_gt += len(gt_ids)
+        self.n_hyp += len(hyp_ids)
+        for g in gt_ids:
+            self._gt_len[g] += 1
+        for h in hyp_ids:
+            self._hyp_len[h] += 1
+        for i, j in zip(*np.nonzero(ok), strict=True):
+            self._overlap[(gt_ids[i], hyp_ids[j])] += 1
+
+        pairs: dict[int, int] = {}  # gt row -> hyp column
+        hyp_col = {h: j for j, h in enumerate(hyp_ids)}
+        for i, g in enumerate(gt_ids):  # keep last frame's correspondences that still hold
+            j = hyp_col.get(self._last_match.get(g))
+            if j is not None and ok[i, j] and j not in pairs.values():
+                pairs[i] = j
+        free_g = [i for i in range(len(gt_ids)) if i not in pairs]
+        free_h = [j for j in range(len(hyp_ids)) if j not in pairs.values()]
+        if free_g and free_h:
+            sub = np.where(ok[np.ix_(free_g, free_h)], iou[np.ix_(free_g, free_h)], 0.0)
+            rows, cols = linear_sum_assignment(-sub)
+            for r, c in zip(rows, cols, strict=True):
+                if sub[r, c] >= self.iou_threshold:
+                    pairs[free_g[r]] = free_h[c]
+        for i, j in pairs.items():
+            g, h = gt_ids[i], hyp_ids[j]
+            if g in self._last_match and self._last_match[g] != h:
+                self.switches += 1
+            self._last_match[g] = h
+        self.matches += len(pairs)
+        self.misses += len(gt_ids) - len(pairs)
+        self.false_positives += len(hyp_ids) - len(pairs)
+
+    def idf1(self) -> float:
+        if self.n_gt + self.n_hyp == 0:
+            return float("nan")
+        gts, hyps = list(self._gt_len), list(self._hyp_len)
+        if not gts or not hyps:
+            return 0.0
+        g_index = {g: i for i, g in enumerate(gts)}
+        h_index = {h: j for j, h in enumerate(hyps)}
+        overlap = np.zeros((len(gts), len(hyps)))
+        for (g, h), n in self._overlap.items():
+            overlap[g_index[g], h_index[h]] = n
+        rows, cols = linear_sum_assignment(-overlap)
+        idtp = overlap[rows, cols].sum()
+        return float(2 * idtp / (self.n_gt + self.n_hyp))
+
+    def summary(self) -> dict[str, float | int]:
+        mota = (
+            1 - (self.misses + self.false_positives + self.switches) / self.n_gt
+            if self.n_gt
+            else float("nan")
+        )
+        return {
+            "mota": float(mota),
+            "idf1": self.idf1(),
+            "id_switches": self.switches,
+            "n_gt": self.n_gt,
+            "misses": self.misses,
+            "false_positives": self.false_positives,
+        }
