@@ -568,6 +568,10 @@ def eval_(
         typer.Option(min=32, help="Long side of the network input. Default: the model's."),
     ] = None,
     threads: ThreadsOpt = None,
+    track: TrackOpt = True,
+    fps: Annotated[
+        float, typer.Option(help="Frame rate of tracking sequences (KITTI's: 10).")
+    ] = 10.0,
     json_path: Annotated[
         Path | None,
         typer.Option("--json", help="Write the metrics as JSON.", dir_okay=False),
@@ -602,6 +606,8 @@ def eval_(
             conf=conf,
             imgsz=imgsz,
             threads=threads,
+            track=track,
+            fps=fps,
         )
         result = evaluate(config, progress=None if quiet else _frame_bar)
         if json_path is not None:

@@ -24,7 +24,9 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from itertools import compress
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,6 +37,9 @@ from monodist.depth.metrics import binned_metrics
 from monodist.detections import Detections
 from monodist.distance import ALIASES, DistanceMethod, available_methods, get_method
 from monodist.errors import MonodistError
+
+if TYPE_CHECKING:
+    from monodist.track.evaluation import TrackingEvaluation
 
 VEHICLES: tuple[str, ...] = ("Car", "Van", "Truck")
 VEHICLE_GROUP = "vehicle"
@@ -68,6 +73,8 @@ class EvalConfig:
     conf: float = 0.25
     imgsz: int | None = None
     threads: int | None = None
+    track: bool = True  # tracking layout: also run the tracker and score it
+    fps: float = 10.0  # frame rate of tracking sequences (KITTI: 10 Hz)
 
     def __post_init__(self) -> None:
         if self.gt_boxes == (self.model is not None):
@@ -77,6 +84,8 @@ class EvalConfig:
             raise MonodistError(
                 f"unknown classes {unknown}; KITTI classes: {', '.join(kitti.DEFAULT_CLASSES)}"
             )
+        if not self.fps > 0:
+            raise MonodistError(f"--fps must be positive, got {self.fps:g}")
         if not self.max_depth_m > 0:
             raise MonodistError(f"--max-depth must be positive, got {self.max_depth_m:g}")
         if self.distance not in available_methods():
@@ -123,6 +132,7 @@ class EvalResult:
     samples: DistanceSamples
     n_labelled: dict[str, int]  # labelled boxes per group within the depth range
     detection: dict[str, dict[str, float | int | None]] | None = None
+    tracking: TrackingEvaluation | None = None  # tracking layout only
 
     def distance(self, method: str, euclidean: bool = False) -> dict[str, dict]:
         """{group: {"all": metrics, "bins": {...}}} for one method."""
@@ -152,6 +162,8 @@ class EvalResult:
         }
         if self.detection is not None:
             report["detection"] = self.detection
+        if self.tracking is not None:
+            report |= self.tracking.to_json()
         report["config"] = config
         return report
 
@@ -278,31 +290,39 @@ def evaluate(
     all_dets: list[Detections] = []
     all_objects: list[list[kitti.KittiObject]] = []
     calibs: dict[Path, Intrinsics] = {}
+    tracking = None
+    if layout == "tracking" and config.track:
+        from monodist.track.evaluation import TrackingEvaluation
+
+        tracking = TrackingEvaluation(groups, config.fps, config.max_depth_m)
     for frame in progress(frames) if progress else frames:
         if frame.calib not in calibs:
             calibs[frame.calib] = load_calib(frame.calib, "P2")
         intrinsics = calibs[frame.calib]
         wh = _frame_size(frame, intrinsics)
-        targets = [
-            o for o in frame.objects
-            if o.type in config.classes and 0 < o.location[2] <= config.max_depth_m
-        ]  # fmt: skip
+        keep = [i for i, o in enumerate(frame.objects) if o.type in config.classes]
+        labelled = [frame.objects[i] for i in keep]
+        in_range = np.array([0 < o.location[2] <= config.max_depth_m for o in labelled], bool)
         for group in groups:
             members = VEHICLES if group == VEHICLE_GROUP else (group,)
-            n_labelled[group] += sum(o.type in members for o in targets)
-        if detector is None:
-            boxes = _gt_detections(targets, config.classes)
+            n_labelled[group] += sum(o.type in members for o in compress(labelled, in_range))
+        if detector is None:  # the labelled boxes are the detections, matched to themselves
+            boxes = _gt_detections(labelled, config.classes)
+            matched = np.arange(len(labelled))
         else:
-            image = _read_image(frame.image)
-            dets = detector(image)
+            dets = detector(_read_image(frame.image))
             all_dets.append(dets)
             all_objects.append(frame.objects)
-            confident = dets[dets.score >= config.conf]
-            matched = match_detections(confident, np.array([o.bbox for o in targets]))
-            targets = [o for o, m in zip(targets, matched, strict=True) if m >= 0]
-            boxes = confident[matched[matched >= 0]]
+            boxes = dets[dets.score >= config.conf]
+            matched = match_detections(boxes, np.array([o.bbox for o in labelled]))
+        results = {name: m(boxes, intrinsics, wh) for name, m in methods.items()}
+        scored = in_range & (matched >= 0)
+        targets = [o for o, ok in zip(labelled, scored, strict=True) if ok]
         if targets:
-            samples.add(targets, {name: m(boxes, intrinsics, wh) for name, m in methods.items()})
+            samples.add(targets, {name: r[matched[scored]] for name, r in results.items()})
+        if tracking is not None:
+            track_ids = [frame.track_ids[i] for i in keep] if frame.track_ids else []
+            tracking.add(frame.key, labelled, track_ids, results[config.distance], matched)
     detection = None if detector is None else detection_ap(all_dets, all_objects, groups)
     return EvalResult(
         config=config,
@@ -313,6 +333,7 @@ def evaluate(
         samples=samples,
         n_labelled=n_labelled,
         detection=detection,
+        tracking=tracking,
     )
 
 

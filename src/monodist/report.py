@@ -124,9 +124,38 @@ def paper_tables(result: EvalResult) -> str:
     return "\n".join(t1) + "\n\n" + "\n".join(t2)
 
 
+def tracking_table(result: EvalResult) -> str:
+    """Per class: MOTA, IDF1, ID switches; smoothed against per-frame depth on the tracked
+    boxes; closing-speed RMSE."""
+    t = result.tracking
+    if t is None:
+        return ""
+    report = t.to_json()
+    lines = [
+        "Tracking (labelled tracks against confirmed tracks, IoU 0.5)",
+        f"{'class':<11}{'n_gt':>7}{'MOTA':>8}{'IDF1':>8}{'IDsw':>6}{'AbsRel':>9}{'smoothed':>10}"
+        f"{'speed RMSE':>12}{'<=30 m':>9}",
+    ]
+    for group in result.groups:
+        mot, speed = report["tracking"][group], report["closing_speed"][group]
+        frame = t.depth_metrics(group, smoothed=False)["all"]["abs_rel"]
+        smooth = t.depth_metrics(group)["all"]["abs_rel"]
+        lines.append(
+            f"{group:<11}{mot['n_gt']:>7}{_fmt('', mot['mota']):>8}{_fmt('', mot['idf1']):>8}"
+            f"{mot['id_switches']:>6}{_fmt('', frame):>9}{_fmt('', smooth):>10}"
+            f"{_fmt('rmse', speed['rmse_mps']):>12}{_fmt('rmse', speed['rmse_mps_within_30m']):>9}"
+        )
+    lines.append(
+        "AbsRel: per-frame and smoothed depth of the same tracked boxes; speed RMSE in m/s "
+        "against the labelled track's z differences"
+    )
+    return "\n".join(lines)
+
+
 def full_report(result: EvalResult) -> str:
     parts = [summary_line(result)]
     if result.detection is not None:
         parts.append(detection_table(result.detection))
+    parts.append(tracking_table(result))
     parts += [distance_table(result), distance_table(result, euclidean=True), paper_tables(result)]
     return "\n\n".join(p for p in parts if p)

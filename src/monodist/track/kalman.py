@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+MIN_DEPTH_M = 0.5  # the filtered depth never extrapolates nearer than this
 # DeepSORT's noise weights, relative to the box height.
 _STD_POSITION = 1.0 / 20
 _STD_VELOCITY = 1.0 / 160
@@ -103,6 +104,7 @@ class DepthKalman:
 
     accel_std: float = 0.5
     init_speed_std: float = 10.0  # m/s: nothing is known about the speed at first
+
     z: float = math.nan
     v: float = 0.0
     p00: float = 0.0
@@ -117,6 +119,8 @@ class DepthKalman:
             return
         q = self.accel_std**2
         self.z += self.v * dt
+        if self.z < MIN_DEPTH_M:  # a box still in view is in front of the camera: stop there
+            self.z, self.v = MIN_DEPTH_M, 0.0
         # P = F P F^T + Q, F = [[1, dt], [0, 1]], Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]
         p00 = self.p00 + 2 * dt * self.p01 + dt * dt * self.p11 + q * dt**3 / 3
         p01 = self.p01 + dt * self.p11 + q * dt**2 / 2

@@ -68,6 +68,7 @@ class TrackerConfig:
     # m/s^2 of relative acceleration the depth filter expects: 0.5 smooths KITTI's per-frame
     # depths by 23 % (docs/tracking.md) but takes about 1.5 s to follow a hard brake
     accel_std: float = 0.5
+    init_speed_std: float = 30.0  # m/s: an oncoming car closes at 20-30 m/s
     box_velocity_noise: float = 1 / 40  # see BoxKalman; 1/40 halved ID switches on KITTI
 
 
@@ -177,7 +178,7 @@ class Tracker:
         if new:
             mean, cov = self._kf.initiate(dets.xyxy[new])
             for d, mk, ck in zip(new, mean, cov, strict=True):
-                depth = DepthKalman(accel_std=cfg.accel_std)
+                depth = DepthKalman(accel_std=cfg.accel_std, init_speed_std=cfg.init_speed_std)
                 depth.update(_at(dets.depth_m, d), _at(dets.depth_std_m, d), time_s)
                 track = Track(mk, ck, int(groups[d]), depth)
                 if cfg.min_hits <= 1:

@@ -1,0 +1,141 @@
+"""Tracking quality on KITTI tracking labels, for `monodist eval` on a tracking layout.
+
+Frames arrive in order, sequence by sequence; each sequence gets a fresh tracker, fed the
+frame's detections (or its labelled boxes with `--gt-boxes`) at frame / fps seconds. Scored:
+
+- `tracking`: MOTA, IDF1 and ID switches per class and for the vehicle group (monodist.track.
+  metrics, IoU 0.5), labelled tracks against the confirmed tracks of that class;
+- `distance_smoothed`: the tracks' smoothed depth on the boxes matched to a labelled object
+  (IoU >= 0.5) that belong to a confirmed track, against the label's z, in the shape of
+  `distance`; the per-frame depth of the same boxes is kept for comparison;
+- `closing_speed`: the tracks' closing speed against the labelled one, -(z_t - z_t-1) * fps
+  from the same labelled track in consecutive frames (positive approaching), RMSE per class,
+  overall and within 30 m.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from monodist import kitti
+from monodist.depth.metrics import binned_metrics
+from monodist.detections import Detections
+from monodist.distance import ALIASES
+from monodist.track.metrics import MotAccumulator
+from monodist.track.stage import TrackingOptions, TrackingStage
+
+VEHICLES = ("Car", "Van", "Truck")
+NEAR_M = 30.0
+
+
+def _members(group: str) -> tuple[str, ...]:
+    return VEHICLES if group == "vehicle" else (group,)
+
+
+class TrackingEvaluation:
+    def __init__(
+        self,
+        groups: Sequence[str],
+        fps: float = 10.0,
+        max_depth_m: float = 80.0,
+        options: TrackingOptions | None = None,
+    ) -> None:
+        self.groups = tuple(groups)
+        self.fps = fps
+        self.max_depth_m = max_depth_m
+        self.options = options or TrackingOptions()
+        self.acc = {g: MotAccumulator() for g in self.groups}
+        self.rows: list[tuple[str, float, float, float]] = []  # class, z, per-frame, smoothed
+        self.speeds: list[tuple[str, float, float, float]] = []  # class, true, predicted, z
+        self._seq: str | None = None
+        self._stage: TrackingStage | None = None
+        self._previous: dict[int, tuple[int, float]] = {}  # track id -> (frame, z)
+
+    def add(
+        self,
+        key: str,
+        labelled: Sequence[kitti.KittiObject],
+        track_ids: Sequence[int],
+        dets: Detections,
+        matched: np.ndarray,
+    ) -> Detections:
+        """One frame: its labelled objects (with their track ids), the detections with distances,
+        and matched[i], the detection of labelled object i (-1: none). Returns the tracked
+        detections."""
+        seq, number = key.rsplit("/", 1)
+        frame = int(number)
+        if seq != self._seq:
+            self._seq = seq
+            self._stage = TrackingStage(self.options, self.fps)
+            self._previous = {}
+        out = self._stage(dets, frame / self.fps)  # type: ignore[misc]
+        tid = out.data["track_id"]
+        det_class = [ALIASES.get(n.strip().lower().replace(" ", "_")) for n in out.names]
+        for group in self.groups:
+            members = _members(group)
+            gt = [i for i, o in enumerate(labelled) if o.type in members]
+            hyp = [
+                j for j in range(len(out)) if tid[j] >= 0 and det_class[out.class_id[j]] in members
+            ]
+            self.acc[group].update(
+                [(seq, track_ids[i]) for i in gt],
+                np.array([labelled[i].bbox for i in gt]).reshape(-1, 4),
+                [(seq, int(tid[j])) for j in hyp],
+                out.xyxy[hyp],
+            )
+        smooth = out.data["depth_smooth_m"]
+        closing = out.data["closing_speed_mps"]
+        for i, obj in enumerate(labelled):
+            j, z = int(matched[i]), obj.location[2]
+            if j < 0 or not 0 < z <= self.max_depth_m or tid[j] < 0:
+                continue
+            if math.isfinite(smooth[j]):
+                self.rows.append((obj.type, z, float(out.depth_m[j]), float(smooth[j])))
+            before = self._previous.get(track_ids[i])
+            if before is not None and before[0] == frame - 1 and math.isfinite(closing[j]):
+                true_speed = -(z - before[1]) * self.fps
+                self.speeds.append((obj.type, true_speed, float(closing[j]), z))
+        self._previous = {
+            t: (frame, o.location[2]) for t, o in zip(track_ids, labelled, strict=True)
+        }
+        return out
+
+    def _select(self, group: str, table: list) -> np.ndarray:
+        members = _members(group)
+        rows = [r[1:] for r in table if r[0] in members]
+        return np.array(rows, np.float64).reshape(-1, 3)
+
+    def depth_metrics(self, group: str, smoothed: bool = True) -> dict:
+        """binned metrics of the smoothed (or the per-frame) depth on the tracked boxes."""
+        rows = self._select(group, self.rows)
+        return binned_metrics(rows[:, 2 if smoothed else 1], rows[:, 0], max_depth=self.max_depth_m)
+
+    def speed_metrics(self, group: str) -> dict:
+        rows = self._select(group, self.speeds)
+        err = rows[:, 1] - rows[:, 0]
+        near = rows[:, 2] <= NEAR_M
+        return {
+            "rmse_mps": float(np.sqrt(np.mean(err**2))) if len(err) else None,
+            "n": len(err),
+            "rmse_mps_within_30m": float(np.sqrt(np.mean(err[near] ** 2))) if near.any() else None,
+            "n_within_30m": int(near.sum()),
+        }
+
+    def to_json(self) -> dict:
+        tracking = {}
+        for group in self.groups:
+            s = self.acc[group].summary()
+            tracking[group] = {
+                "mota": None if math.isnan(s["mota"]) else s["mota"],
+                "idf1": None if math.isnan(s["idf1"]) else s["idf1"],
+                "id_switches": s["id_switches"],
+                "n_gt": s["n_gt"],
+            }
+        return {
+            "tracking": tracking,
+            "distance_smoothed": {g: self.depth_metrics(g) for g in self.groups},
+            "closing_speed": {g: self.speed_metrics(g) for g in self.groups},
+        }
