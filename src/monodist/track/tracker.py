@@ -18,8 +18,8 @@ walking past a car does not steal its track. Each matched box feeds the track's 
 with its distance estimate and std; the track's smoothed depth, closing speed (positive when
 approaching) and TTC go back onto the box. TTC = depth / closing speed, only while closing
 faster than `min_closing_mps`, with at least `min_depth_updates` measurements over at least
-`min_span_s`, and when the closing speed is known to within half its value: never from a single
-frame, never negative.
+`min_span_s`, and when the closing speed's std is below `max_speed_rel_std` of its value: never
+from a single frame, never negative.
 """
 
 from __future__ import annotations
@@ -63,8 +63,11 @@ class TrackerConfig:
     min_hits: int = 2
     max_misses: int = 30
     min_closing_mps: float = 0.5
-    min_depth_updates: int = 3
-    min_span_s: float = 0.2
+    # TTC only from a settled filter: a young track's speed is mostly noise (a detector's depth
+    # jumps by metres between frames), and a false "danger" is worse than a late one
+    min_depth_updates: int = 5
+    min_span_s: float = 0.5
+    max_speed_rel_std: float = 0.3
     # m/s^2 of relative acceleration the depth filter expects: 0.5 smooths KITTI's per-frame
     # depths by 23 % (docs/tracking.md) but takes about 1.5 s to follow a hard brake
     accel_std: float = 0.5
@@ -237,7 +240,7 @@ class Tracker:
             f.updates < cfg.min_depth_updates
             or f.last_time - f.first_time < cfg.min_span_s
             or closing < cfg.min_closing_mps
-            or f.speed_std > 0.5 * closing
+            or f.speed_std > cfg.max_speed_rel_std * closing
         ):
             return math.nan
         return f.z / closing
