@@ -81,6 +81,26 @@ NamesOpt = Annotated[
         show_default=False,
     ),
 ]
+CameraOpt = Annotated[
+    str, typer.Option(help="Camera to read from a KITTI calib: P0..P3, P_rect_02, K_02.")
+]
+ImgszOpt = Annotated[
+    int | None,
+    typer.Option(min=32, help="Long side of the network input. Default: the model's (640)."),
+]
+ConfOpt = Annotated[float, typer.Option(min=0.0, max=1.0, help="Score threshold.")]
+IouOpt = Annotated[float, typer.Option(min=0.0, max=1.0, help="NMS IoU threshold.")]
+ClassesOpt = Annotated[
+    str | None, typer.Option(help="Keep only these classes, comma separated: car,van,truck.")
+]
+FpsOpt = Annotated[
+    float,
+    typer.Option(help="Frame rate of image sequences, and of videos whose header has none."),
+]
+VidStrideOpt = Annotated[int, typer.Option(min=1, help="Keep every N-th frame.")]
+MaxFramesOpt = Annotated[
+    int | None, typer.Option(min=1, help="Stop each input after N frames.", show_default=False)
+]
 CameraHeightOpt = Annotated[
     float | None,
     typer.Option(
@@ -231,9 +251,7 @@ def detect(
             show_default=False,
         ),
     ] = None,
-    camera: Annotated[
-        str, typer.Option(help="Camera to read from a KITTI calib: P0..P3, P_rect_02, K_02.")
-    ] = "P2",
+    camera: CameraOpt = "P2",
     fx: Annotated[
         float | None, typer.Option(help="Focal length in pixels (instead of --calib).")
     ] = None,
@@ -248,16 +266,10 @@ def detect(
         float | None,
         typer.Option(help="Horizontal field of view in degrees (an ideal camera)."),
     ] = None,
-    imgsz: Annotated[
-        int | None,
-        typer.Option(min=32, help="Long side of the network input. Default: the model's (640)."),
-    ] = None,
-    conf: Annotated[float, typer.Option(min=0.0, max=1.0, help="Score threshold.")] = 0.25,
-    iou: Annotated[float, typer.Option(min=0.0, max=1.0, help="NMS IoU threshold.")] = 0.45,
-    classes: Annotated[
-        str | None,
-        typer.Option(help="Keep only these classes, comma separated: car,van,truck."),
-    ] = None,
+    imgsz: ImgszOpt = None,
+    conf: ConfOpt = 0.25,
+    iou: IouOpt = 0.45,
+    classes: ClassesOpt = None,
     distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
     camera_height: CameraHeightOpt = None,
     device: DeviceOpt = Device.cpu,
@@ -272,15 +284,9 @@ def detect(
             "--save-video", help="Write an H.264 OUT/STEM.mp4 per video or image sequence."
         ),
     ] = False,
-    fps: Annotated[
-        float,
-        typer.Option(help="Frame rate of image sequences, and of videos whose header has none."),
-    ] = 10.0,
-    vid_stride: Annotated[int, typer.Option(min=1, help="Keep every N-th frame.")] = 1,
-    max_frames: Annotated[
-        int | None,
-        typer.Option(min=1, help="Stop each source after N frames.", show_default=False),
-    ] = None,
+    fps: FpsOpt = 10.0,
+    vid_stride: VidStrideOpt = 1,
+    max_frames: MaxFramesOpt = None,
     track: TrackOpt = True,
     lane_half_width: LaneOpt = 1.8,
     ttc_caution: TtcCautionOpt = 4.0,
@@ -394,19 +400,11 @@ def batch(
     ] = None,
     model: ModelOpt = None,
     names: NamesOpt = None,
-    camera: Annotated[
-        str, typer.Option(help="Camera to read from a KITTI calib: P0..P3, P_rect_02, K_02.")
-    ] = "P2",
-    imgsz: Annotated[
-        int | None,
-        typer.Option(min=32, help="Long side of the network input. Default: the model's (640)."),
-    ] = None,
-    conf: Annotated[float, typer.Option(min=0.0, max=1.0, help="Score threshold.")] = 0.25,
-    iou: Annotated[float, typer.Option(min=0.0, max=1.0, help="NMS IoU threshold.")] = 0.45,
-    classes: Annotated[
-        str | None,
-        typer.Option(help="Keep only these classes, comma separated: car,van,truck."),
-    ] = None,
+    camera: CameraOpt = "P2",
+    imgsz: ImgszOpt = None,
+    conf: ConfOpt = 0.25,
+    iou: IouOpt = 0.45,
+    classes: ClassesOpt = None,
     distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
     camera_height: CameraHeightOpt = None,
     threads: Annotated[
@@ -420,15 +418,9 @@ def batch(
     save_video: Annotated[
         bool, typer.Option("--save-video", help="Also write OUT/<input>/annotated.mp4.")
     ] = False,
-    fps: Annotated[
-        float,
-        typer.Option(help="Frame rate of image sequences, and of videos whose header has none."),
-    ] = 10.0,
-    vid_stride: Annotated[int, typer.Option(min=1, help="Keep every N-th frame.")] = 1,
-    max_frames: Annotated[
-        int | None,
-        typer.Option(min=1, help="Stop each input after N frames.", show_default=False),
-    ] = None,
+    fps: FpsOpt = 10.0,
+    vid_stride: VidStrideOpt = 1,
+    max_frames: MaxFramesOpt = None,
     track: TrackOpt = True,
     lane_half_width: LaneOpt = 1.8,
     ttc_caution: TtcCautionOpt = 4.0,
