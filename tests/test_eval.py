@@ -286,3 +286,30 @@ def test_model_and_gt_boxes_together(tmp_path: Path) -> None:
 def test_config_needs_one_mode() -> None:
     with pytest.raises(MonodistError, match="either a model or --gt-boxes"):
         EvalConfig(FIXTURE)
+
+
+def test_tracking_layout_with_images_and_a_model(tmp_path: Path) -> None:
+    """The fake model finds the same Car and Van in each of 4 frames: one track each."""
+    data = tmp_path / "tracking"
+    (data / "image_02" / "0001").mkdir(parents=True)
+    (data / "label_02").mkdir()
+    (data / "calib").mkdir()
+    shutil.copy(KITTI_CALIB, data / "calib" / "0001.txt")
+    lines = []
+    for k in range(4):
+        image = data / "image_02" / "0001" / f"{k:06d}.png"
+        cv2.imwrite(str(image), np.full((192, 640, 3), 90, np.uint8))
+        lines.append(f"{k} 0 {label('Car', (240, 48, 400, 144), 20.0)}")
+        lines.append(f"{k} 1 {label('Van', (96, 96.0, 160, 134.4), 30.0)}")
+    (data / "label_02" / "0001.txt").write_text("".join(lines))
+    model = write_fake_model(tmp_path / "fake.onnx")
+    out = tmp_path / "eval.json"
+    result = eval_cli("--data", data, "--model", model, "--classes", "car,van", "--json", out)
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["detection"]["Car"]["ap50"] == 1.0
+    car = report["tracking"]["Car"]
+    assert car["id_switches"] == 0 and car["n_gt"] == 4
+    assert car["mota"] == pytest.approx(0.75)  # the first frame's box has no confirmed track yet
+    assert report["distance_smoothed"]["Car"]["all"]["n"] == 3
+    assert "Tracking (labelled tracks" in result.stdout
