@@ -56,6 +56,11 @@ PAPER_FIGURES: dict[str, float] = {"abs_rel": 0.134, "sq_rel": 1.528, "rmse": 4.
 PAPER_BIN_ABS_REL: dict[str, float] = {"0-10": 0.117, "10-20": 0.139, ">20": 0.173}
 
 
+def group_members(group: str) -> tuple[str, ...]:
+    """The KITTI classes a report group counts: the vehicle group's three, or the class itself."""
+    return VEHICLES if group == VEHICLE_GROUP else (group,)
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """What `monodist eval` measures; saved as the "config" of the JSON report.
@@ -113,7 +118,7 @@ class DistanceSamples:
 
     def arrays(self, group: str, method: str, euclidean: bool = False) -> tuple[np.ndarray, ...]:
         """(pred, truth) of the boxes of a class or the vehicle group, for one method."""
-        members = VEHICLES if group == VEHICLE_GROUP else (group,)
+        members = group_members(group)
         sel = np.isin(np.asarray(self.cls, dtype=object), members)
         pred = self.pred_dist if euclidean else self.pred_depth
         truth = self.dist if euclidean else self.depth
@@ -214,13 +219,13 @@ def model_class_groups(names: Sequence[str], groups: Sequence[str]) -> dict[str,
     kitti_of = [ALIASES.get(n.strip().lower().replace(" ", "_")) for n in names]
     out = {}
     for group in groups:
-        members = VEHICLES if group == VEHICLE_GROUP else (group,)
+        members = group_members(group)
         out[group] = np.array([i for i, k in enumerate(kitti_of) if k in members], np.int64)
     return out
 
 
 def _ground_truth(objects: Sequence[kitti.KittiObject], group: str) -> GroundTruth:
-    counted = VEHICLES if group == VEHICLE_GROUP else (group,)
+    counted = group_members(group)
     neighbours = NEIGHBOURS.get(group, ())
     boxes = [o for o in objects if o.type in counted or o.type in neighbours]
     return GroundTruth(
@@ -304,7 +309,7 @@ def evaluate(
         labelled = [frame.objects[i] for i in keep]
         in_range = np.array([0 < o.location[2] <= config.max_depth_m for o in labelled], bool)
         for group in groups:
-            members = VEHICLES if group == VEHICLE_GROUP else (group,)
+            members = group_members(group)
             n_labelled[group] += sum(o.type in members for o in compress(labelled, in_range))
         if detector is None:  # the labelled boxes are the detections, matched to themselves
             boxes = _gt_detections(labelled, config.classes)

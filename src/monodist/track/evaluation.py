@@ -24,15 +24,11 @@ from monodist import kitti
 from monodist.depth.metrics import binned_metrics
 from monodist.detections import Detections
 from monodist.distance import ALIASES
+from monodist.evaluate import group_members
 from monodist.track.metrics import MotAccumulator
 from monodist.track.stage import TrackingOptions, TrackingStage
 
-VEHICLES = ("Car", "Van", "Truck")
 NEAR_M = 30.0
-
-
-def _members(group: str) -> tuple[str, ...]:
-    return VEHICLES if group == "vehicle" else (group,)
 
 
 class TrackingEvaluation:
@@ -75,7 +71,7 @@ class TrackingEvaluation:
         tid = out.data["track_id"]
         det_class = [ALIASES.get(n.strip().lower().replace(" ", "_")) for n in out.names]
         for group in self.groups:
-            members = _members(group)
+            members = group_members(group)
             gt = [i for i, o in enumerate(labelled) if o.type in members]
             hyp = [
                 j for j in range(len(out)) if tid[j] >= 0 and det_class[out.class_id[j]] in members
@@ -104,7 +100,7 @@ class TrackingEvaluation:
         return out
 
     def _select(self, group: str, table: list) -> np.ndarray:
-        members = _members(group)
+        members = group_members(group)
         rows = [r[1:] for r in table if r[0] in members]
         return np.array(rows, np.float64).reshape(-1, 3)
 
