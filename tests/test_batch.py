@@ -328,3 +328,26 @@ def test_ray_engine_equals_the_local_engine(tmp_path: Path, model: Path) -> None
     assert {k: strip(v) for k, v in read_manifest(ray_out).items()} == {
         k: strip(v) for k, v in read_manifest(local).items()
     }
+
+
+def test_summary_counts_warning_onsets_and_the_lowest_ttc() -> None:
+    from monodist.batch.task import _Stats
+    from monodist.detections import Detections
+    from monodist.io.sinks import FrameResult
+
+    stats = _Stats(report=None)
+    # track 1: none, caution, danger, none, caution -> 2 onsets; track 2 (not in path) never
+    levels = [0, 1, 2, 0, 1]
+    ttcs = [np.nan, 3.5, 1.7, np.nan, 3.9]
+    for level, ttc in zip(levels, ttcs, strict=True):
+        dets = Detections(
+            np.array([[0, 0, 10, 10], [20, 0, 30, 10]], np.float32), np.array([0.9, 0.9]),
+            np.array([0, 0]), ("car",), depth_m=np.array([12.0, 8.0]),
+        ).with_data(
+            track_id=np.array([1, 2]), warning=np.array([level, 0]),
+            ttc_s=np.array([ttc, 0.5]), in_path=np.array([True, False]),
+        )  # fmt: skip
+        stats.write(FrameResult(None, "s", None, dets))  # type: ignore[arg-type]
+    assert stats.warnings == 2
+    assert stats.min_ttc == pytest.approx(1.7)  # the out-of-path 0.5 s does not count
+    assert stats.closest == 8.0
