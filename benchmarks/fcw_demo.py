@@ -8,7 +8,7 @@ size. The car ahead then approaches at `--speed` m/s, sampled at 10 Hz. Everythi
 frame is magnified as if it lay at the car's depth, so only the car ahead is meaningful.
 
 The frames go through `monodist detect` (shipped model, fused distance, tracking) as an image
-sequence; the frame with the lowest TTC is copied to `--image`.
+sequence; the last frame with a `danger` warning (else the lowest TTC) is copied to `--image`.
 
 Usage: python benchmarks/fcw_demo.py --out /tmp/fcw [--speed 5] [--image docs/images/fcw.jpg]
 KITTI frame: (c) KITTI Vision Benchmark Suite (Geiger et al., CVPR 2012), CC BY-NC-SA 3.0.
@@ -70,7 +70,8 @@ def main() -> None:
         )
     warned = [r for r in rows if r["ttc_s"]]
     if args.image is not None and warned:
-        worst = min(warned, key=lambda r: float(r["ttc_s"]))
+        danger = [r for r in warned if r["warning"] == "danger"]
+        worst = danger[-1] if danger else min(warned, key=lambda r: float(r["ttc_s"]))
         shutil.copy(run / "frames" / "sequence" / f"{int(worst['frame']):06d}.jpg", args.image)
         print(f"wrote {args.image} (frame {worst['frame']}, {worst['warning']})")
 

@@ -325,3 +325,15 @@ def test_detect_tracks_videos_by_default(tmp_path: Path) -> None:
             assert all(r["warning"] in LEVELS for r in rows)
         else:
             assert set(ids) == {""} and {r["warning"] for r in rows} == {""}
+
+
+def test_irregularly_numbered_stills_are_not_tracked(tmp_path: Path) -> None:
+    from monodist.io.sources import ImageSequenceSource
+
+    def source(names: list[str]) -> ImageSequenceSource:
+        return ImageSequenceSource([tmp_path / n for n in names], "x", "x")
+
+    assert not source(["000001.png", "000008.png", "000142.png"]).is_time_sequence()  # KITTI
+    assert source(["000000.png", "000001.png", "000002.png"]).is_time_sequence()
+    assert source(["f0005.jpg", "f0010.jpg", "f0015.jpg"]).is_time_sequence()  # every 5th
+    assert source(["a.png", "b.png", "c.png"]).is_time_sequence()  # nothing says otherwise

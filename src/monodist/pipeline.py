@@ -219,7 +219,7 @@ def _run_source(
     for sink in stages.sinks:
         sink.begin_source(source, report.stem)
     track = None
-    if stages.tracking is not None and source.kind != "image":
+    if stages.tracking is not None and _is_clip(source):
         from monodist.track.stage import TrackingStage
 
         track = TrackingStage(stages.tracking, source.output_fps)
@@ -240,6 +240,17 @@ def _run_source(
             bar.close()
         if source.cut_short:
             report.cut_short = source.cut_reason or "ended early"
+
+
+def _is_clip(source: FrameSource) -> bool:
+    """Whether the source's frames follow each other in time, so tracking means something."""
+    if source.kind == "image":
+        return False
+    is_sequence = getattr(source, "is_time_sequence", None)
+    if is_sequence is not None and not is_sequence():
+        _log.info("%s: frame numbers jump irregularly, taken as stills: not tracked", source.name)
+        return False
+    return True
 
 
 def _process(

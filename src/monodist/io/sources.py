@@ -17,6 +17,7 @@ decoded and reports `cut_short`.
 from __future__ import annotations
 
 import glob
+import itertools
 import logging
 import math
 import re
@@ -207,6 +208,16 @@ class ImageSequenceSource(FrameSource):
     def expected_frames(self) -> int:
         return self._limit(len(self.paths))
 
+    def is_time_sequence(self) -> bool:
+        """False when the files are numbered with irregular gaps (KITTI object frames 000001,
+        000008, 000142: separate stills, not a clip); True for consecutive or evenly stepped
+        numbers, and for names without numbers (nothing says they are not a clip)."""
+        numbers = [_trailing_number(p.stem) for p in self.paths]
+        if len(numbers) < 3 or any(n is None for n in numbers):
+            return True
+        steps = {b - a for a, b in itertools.pairwise(numbers)}  # type: ignore[operator]
+        return len(steps) == 1
+
     def __iter__(self) -> Iterator[Frame]:
         self.frames_read = 0
         for index in range(0, len(self.paths), self.vid_stride):
@@ -216,6 +227,11 @@ class ImageSequenceSource(FrameSource):
             image = read_image(path)
             self.frames_read += 1
             yield Frame(image, index, index / self.fps, path)
+
+
+def _trailing_number(stem: str) -> int | None:
+    match = re.search(r"(\d+)$", stem)
+    return int(match.group(1)) if match else None
 
 
 def valid_fps(value: float, fallback: float, name: str) -> float:
