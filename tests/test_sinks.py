@@ -26,7 +26,7 @@ from monodist.io.sources import Frame, ImageSequenceSource, ImageSource
 
 HEADER = (
     "source,frame,time_s,class,score,x1,y1,x2,y2,distance_m,depth_m,lateral_m,method,truncated,"
-    "track_id,depth_smooth_m,closing_speed_mps,ttc_s,in_path,warning"
+    "track_id,depth_smooth_m,closing_speed_mps,ttc_s,in_path,warning,image"
 )
 NAMES = ("Car", "Van")
 
@@ -97,6 +97,7 @@ def test_csv_header_and_rows(tmp_path: Path) -> None:
         "method": "pinhole",
         "truncated": "0",
         **dict.fromkeys(TRACK_FIELDS, ""),  # no tracking in this run: empty, not made up
+        "image": "",  # a frame without a file (as from a video)
     }
     # NaN distances are empty fields; truncated is 0/1.
     assert (rows[1]["class"], rows[1]["distance_m"], rows[1]["depth_m"]) == ("Van", "", "")
@@ -258,3 +259,12 @@ def test_csv_track_columns(tmp_path: Path) -> None:
     rows = read_rows(path)
     assert [rows[0][k] for k in TRACK_FIELDS] == ["3", "11.88", "2.50", "4.75", "1", "caution"]
     assert [rows[1][k] for k in TRACK_FIELDS] == ["", "", "", "", "0", "none"]
+
+
+def test_csv_image_column_names_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "detections.csv"
+    source = sequence()
+    frame = Frame(np.zeros((60, 121, 3), np.uint8), 8, 0.8, Path("seq/000008.png"))
+    with CsvSink(path) as sink:
+        sink.write(FrameResult(source, source.stem, frame, detections(1)))
+    assert read_rows(path)[0]["image"] == "000008.png"

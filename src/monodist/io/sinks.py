@@ -162,7 +162,12 @@ TRACK_COLUMNS: tuple[Column, ...] = (
     Column("in_path", _data("in_path", lambda v: str(int(v)))),
     Column("warning", _data("warning", _warning)),
 )
-CSV_COLUMNS: tuple[Column, ...] = DETECT_COLUMNS + TRACK_COLUMNS
+# The image file of the frame (images and image folders; empty for video frames): in a folder of
+# stills the frame number alone does not say which file a row belongs to.
+IMAGE_COLUMNS: tuple[Column, ...] = (
+    Column("image", lambda r, i: "" if r.frame.path is None else r.frame.path.name),
+)
+CSV_COLUMNS: tuple[Column, ...] = DETECT_COLUMNS + TRACK_COLUMNS + IMAGE_COLUMNS
 CSV_HEADER: tuple[str, ...] = tuple(c.name for c in CSV_COLUMNS)
 
 
