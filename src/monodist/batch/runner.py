@@ -89,7 +89,10 @@ def _task(item: BatchInput, out: Path) -> InputTask:
 
 
 def _entry(item: BatchInput, result: InputResult) -> dict:
-    size, mtime = item.fingerprint()
+    try:
+        size, mtime = item.fingerprint()
+    except OSError:  # removed while the run went on: --resume will not take it as unchanged
+        size, mtime = None, None
     entry = {"path": item.rel, "kind": item.kind, "size": size, "mtime": mtime}
     entry |= result.to_dict()
     del entry["rel"]
