@@ -196,7 +196,7 @@ def test_no_ttc_from_the_first_frames_of_a_track() -> None:
 
 def test_non_monotonic_and_missing_times(caplog: pytest.LogCaptureFixture) -> None:
     tracker = Tracker(fps=10.0)
-    times = [0.0, 0.1, 0.1, 0.05, math.nan, 0.5, 0.6, 0.7]
+    times = [math.nan, 0.1, 0.1, 0.05, math.nan, 0.5, 0.6, 0.7]
     with caplog.at_level(logging.WARNING):
         out = [tracker.step(d, t) for d, t in zip(approach(5.0, len(times)), times, strict=True)]
     assert "do not increase" in caplog.text and caplog.text.count("do not increase") == 1

@@ -109,6 +109,7 @@ class Tracker:
         nominal = 1.0 / self.fps
         if not math.isfinite(self.last_time):
             dt = nominal
+            time_s = time_s if math.isfinite(time_s) else 0.0
         elif not math.isfinite(time_s) or time_s <= self.last_time:
             if not self._warned_time:
                 _log.warning(
@@ -238,7 +239,7 @@ class Tracker:
         closing = -f.v
         if (
             f.updates < cfg.min_depth_updates
-            or f.last_time - f.first_time < cfg.min_span_s
+            or not f.last_time - f.first_time >= cfg.min_span_s  # NaN: not settled
             or closing < cfg.min_closing_mps
             or f.speed_std > cfg.max_speed_rel_std * closing
         ):
