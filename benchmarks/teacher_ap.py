@@ -53,9 +53,9 @@ def main() -> None:
     tiling, config = TilingConfig(), LabelConfig()
     weights = [config.weights.get(t.name, 1.0) for t in teachers]
 
-    runs: dict[str, list[Detections]] = {"default model": [], **{t.name: [] for t in teachers}}
-    seconds = dict.fromkeys([*runs, "ensemble (WBF)"], 0.0)
-    runs["ensemble (WBF)"] = []
+    names = ["default model", *(t.name for t in teachers), "ensemble (WBF)"]
+    runs: dict[str, list[Detections]] = {name: [] for name in names}
+    seconds = dict.fromkeys(names, 0.0)
     for image in images:
         start = time.perf_counter()
         runs["default model"].append(model(image))

@@ -84,9 +84,14 @@ BORDER_MARGIN_PX = 2.0
 TRUNCATED_REL_STD = 0.4
 
 
+def kitti_class(name: str) -> str | None:
+    """The KITTI class of a detector class name (case-insensitive, COCO aliases mapped), or None."""
+    return ALIASES.get(name.strip().lower().replace(" ", "_"))
+
+
 def height_prior(name: str) -> HeightPrior | None:
     """The height prior of a detector class name (case-insensitive, aliases mapped), or None."""
-    kitti = ALIASES.get(name.strip().lower().replace(" ", "_"))
+    kitti = kitti_class(name)
     return None if kitti is None else KITTI_HEIGHTS[kitti]
 
 

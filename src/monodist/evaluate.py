@@ -35,8 +35,9 @@ from monodist.ap import GroundTruth, box_iou, evaluate_ap
 from monodist.camera import Intrinsics, load_calib
 from monodist.depth.metrics import binned_metrics
 from monodist.detections import Detections
-from monodist.distance import ALIASES, DistanceMethod, available_methods, get_method
+from monodist.distance import DistanceMethod, available_methods, get_method, kitti_class
 from monodist.errors import MonodistError
+from monodist.io.sources import read_image
 
 if TYPE_CHECKING:
     from monodist.track.evaluation import TrackingEvaluation
@@ -216,7 +217,7 @@ def match_detections(
 
 def model_class_groups(names: Sequence[str], groups: Sequence[str]) -> dict[str, np.ndarray]:
     """group -> the model's class ids that count for it (by name, COCO aliases mapped)."""
-    kitti_of = [ALIASES.get(n.strip().lower().replace(" ", "_")) for n in names]
+    kitti_of = [kitti_class(n) for n in names]
     out = {}
     for group in groups:
         members = group_members(group)
@@ -304,7 +305,6 @@ def evaluate(
         if frame.calib not in calibs:
             calibs[frame.calib] = load_calib(frame.calib, "P2")
         intrinsics = calibs[frame.calib]
-        wh = _frame_size(frame, intrinsics)
         keep = [i for i, o in enumerate(frame.objects) if o.type in config.classes]
         labelled = [frame.objects[i] for i in keep]
         in_range = np.array([0 < o.location[2] <= config.max_depth_m for o in labelled], bool)
@@ -314,8 +314,11 @@ def evaluate(
         if detector is None:  # the labelled boxes are the detections, matched to themselves
             boxes = _gt_detections(labelled, config.classes)
             matched = np.arange(len(labelled))
+            wh = _frame_size(frame, intrinsics)
         else:
-            dets = detector(_read_image(frame.image))
+            image = read_image(frame.image)  # type: ignore[arg-type]
+            wh = (image.shape[1], image.shape[0])
+            dets = detector(image)
             all_dets.append(dets)
             all_objects.append(frame.objects)
             boxes = dets[dets.score >= config.conf]
@@ -340,12 +343,3 @@ def evaluate(
         detection=detection,
         tracking=tracking,
     )
-
-
-def _read_image(path: Path | None) -> np.ndarray:
-    import cv2
-
-    image = None if path is None else cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise MonodistError("cannot decode image", path=path)
-    return image

@@ -188,11 +188,10 @@ def find_object_frames(root: str | Path, labels: bool = True) -> list[str]:
 
 def image_path(root: str | Path, frame_id: str) -> Path:
     """The image of a frame (png first, then jpg)."""
-    for suffix in IMAGE_SUFFIXES:
-        path = Path(root) / "image_2" / f"{frame_id}{suffix}"
-        if path.is_file():
-            return path
-    raise MonodistError(f"no image for frame {frame_id}", path=Path(root) / "image_2")
+    path = _image_in(Path(root) / "image_2", frame_id)
+    if path is None:
+        raise MonodistError(f"no image for frame {frame_id}", path=Path(root) / "image_2")
+    return path
 
 
 def label_path(root: str | Path, frame_id: str) -> Path:

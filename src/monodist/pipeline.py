@@ -243,14 +243,12 @@ def _run_source(
 
 
 def _is_clip(source: FrameSource) -> bool:
-    """Whether the source's frames follow each other in time, so tracking means something."""
-    if source.kind == "image":
-        return False
-    is_sequence = getattr(source, "is_time_sequence", None)
-    if is_sequence is not None and not is_sequence():
+    """Whether to track the source; says so when a folder of images is taken as stills."""
+    if source.is_time_sequence():
+        return True
+    if source.kind == "images":
         _log.info("%s: frame numbers jump irregularly, taken as stills: not tracked", source.name)
-        return False
-    return True
+    return False
 
 
 def _process(

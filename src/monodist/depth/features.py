@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from monodist.distance import ALIASES
+from monodist.distance import kitti_class
 
 if TYPE_CHECKING:
     from monodist.camera import Intrinsics
@@ -58,7 +58,7 @@ N_FEATURES = len(FEATURE_NAMES)
 
 def class_index(name: str) -> int:
     """Index into CLASSES of a detector or KITTI class name; unknown names are "Misc"."""
-    kitti = ALIASES.get(name.strip().lower().replace(" ", "_"), "Misc")
+    kitti = kitti_class(name) or "Misc"
     return CLASSES.index(kitti) if kitti in CLASSES else CLASSES.index("Misc")
 
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from monodist.detections import Detections
 from monodist.errors import MonodistError
+from monodist.track.warning import LEVELS
 
 if TYPE_CHECKING:
     from monodist.io.sources import Frame, FrameSource
@@ -148,8 +149,6 @@ def _track_id(v: float) -> str:
 
 
 def _warning(v: float) -> str:
-    from monodist.track.warning import LEVELS
-
     return LEVELS[int(v)]
 
 

@@ -157,6 +157,10 @@ class FrameSource:
         """How many frames iteration will yield, if known (for progress bars)."""
         return None
 
+    def is_time_sequence(self) -> bool:
+        """Whether the frames follow each other in time (a clip), so tracking means something."""
+        return self.kind != "image"
+
     def _limit(self, n: int) -> int:
         """Frames yielded out of `n` decodable ones, after stride and --max-frames."""
         k = -(-n // self.vid_stride)  # ceil: frames 0, s, 2s, ... below n

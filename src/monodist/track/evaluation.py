@@ -23,7 +23,7 @@ import numpy as np
 from monodist import kitti
 from monodist.depth.metrics import binned_metrics
 from monodist.detections import Detections
-from monodist.distance import ALIASES
+from monodist.distance import kitti_class
 from monodist.evaluate import group_members
 from monodist.track.metrics import MotAccumulator
 from monodist.track.stage import TrackingOptions, TrackingStage
@@ -69,7 +69,7 @@ class TrackingEvaluation:
             self._previous = {}
         out = self._stage(dets, frame / self.fps)  # type: ignore[misc]
         tid = out.data["track_id"]
-        det_class = [ALIASES.get(n.strip().lower().replace(" ", "_")) for n in out.names]
+        det_class = [kitti_class(n) for n in out.names]
         for group in self.groups:
             members = group_members(group)
             gt = [i for i, o in enumerate(labelled) if o.type in members]

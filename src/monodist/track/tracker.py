@@ -33,7 +33,7 @@ from scipy.optimize import linear_sum_assignment
 
 from monodist.ap import box_iou
 from monodist.detections import Detections
-from monodist.distance import ALIASES
+from monodist.distance import kitti_class
 from monodist.track.kalman import BoxKalman, DepthKalman, xyah_to_xyxy
 
 _log = logging.getLogger(__name__)
@@ -45,11 +45,9 @@ _GROUP |= {"Cyclist": 2}
 
 def class_groups(names: tuple[str, ...]) -> np.ndarray:
     """Group of each class name: 0 vehicle, 1 person, 2 two-wheeler, 3 + index otherwise."""
-    out = []
-    for i, name in enumerate(names):
-        kitti = ALIASES.get(name.strip().lower().replace(" ", "_"))
-        out.append(_GROUP.get(kitti, 3 + i) if kitti else 3 + i)
-    return np.array(out, np.int64)
+    return np.array(
+        [_GROUP.get(kitti_class(name), 3 + i) for i, name in enumerate(names)], np.int64
+    )
 
 
 @dataclass(frozen=True)
