@@ -13,6 +13,7 @@ with the sequence's calibration, then the tracker, exactly as `monodist detect` 
 - time: `Tracker.step` per frame, measured on these sequences and on a synthetic 30-object frame.
 
 Usage: python benchmarks/bench_tracking.py [--labels DIR] [--method fused] [--seed 0]
+       [--distance-model FILE]
 KITTI labels: (c) KITTI Vision Benchmark Suite (Geiger et al., CVPR 2012), CC BY-NC-SA 3.0.
 """
 
@@ -41,10 +42,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--labels", type=Path, default=SHARED)
     parser.add_argument("--method", default="fused")
+    parser.add_argument(
+        "--distance-model", type=Path, help="a train-distance regressor instead of the shipped one"
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
-    method = get_method(args.method)
+    method = get_method(args.method, model_path=args.distance_model)
     rng = np.random.default_rng(args.seed)
     by_seq: dict[str, list[kitti.LabelledFrame]] = {}
     for frame in kitti.labelled_frames(args.labels):

@@ -306,6 +306,14 @@ def test_bad_arguments_are_one_line_errors(tmp_path: Path, model: Path) -> None:
     bad_calib.write_text("nothing")
     result = batch(tmp_path / "a", "--out", tmp_path / "o", "--model", model, "--calib", bad_calib)
     assert result.exit_code == 2 and "bad.txt" in result.stderr
+    # A broken distance regressor fails once, in the parent, before any worker starts.
+    bad_model = tmp_path / "regressor.onnx"
+    bad_model.write_bytes(b"\x00" * 16)
+    result = batch(
+        tmp_path / "a", "--out", tmp_path / "o", "--model", model, "--distance-model", bad_model
+    )
+    assert result.exit_code == 2 and "regressor.onnx" in result.stderr
+    assert not (tmp_path / "o").exists()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -5,6 +5,7 @@ Fixtures: tests/data/depth/ (KITTI labels, CC BY-NC-SA 3.0, Geiger et al. CVPR 2
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -31,6 +32,7 @@ from monodist.depth.fused import (
 from monodist.depth.ground import GroundDistance, ground
 from monodist.depth.learned import LearnedDistance, default_model_path
 from monodist.detections import Detections
+from monodist.distance import get_method
 from monodist.errors import MonodistError
 from monodist.kitti import kitti_frame_size
 
@@ -273,16 +275,74 @@ def test_runtime_modules_never_import_torch() -> None:
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def test_train_distance_smoke(tmp_path: Path) -> None:
-    """A two-epoch run on the fixtures writes an ONNX the runtime loads and a model card."""
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A two-epoch regressor trained on the fixtures (needs torch)."""
     pytest.importorskip("torch")
     from monodist.train.distance_regressor import RegressorConfig, train_distance
 
-    out = tmp_path / "model.onnx"
+    out = tmp_path_factory.mktemp("regressor") / "model.onnx"
     cfg = RegressorConfig(epochs=2, batch_size=64, holdout_fraction=0.0, hidden=(16, 16))
     report = train_distance([DATA / "object", DATA / "tracking"], out, cfg, log=lambda _: None)
     assert report.n_train_boxes > 20 and report.n_train_rows > report.n_train_boxes
-    assert out.with_suffix(".json").is_file()
-    method = LearnedDistance(out)
+    return out
+
+
+def test_train_distance_smoke(small_model: Path) -> None:
+    """The run writes an ONNX the runtime loads and a model card."""
+    assert small_model.with_suffix(".json").is_file()
+    method = LearnedDistance(small_model)
     result = method(dets([[600.0, 180.0, 650.0, 215.0]]), KITTI, FRAME)
     assert np.isfinite(result.depth_m).all() and method.metadata["feature_version"] == 1
+
+
+def test_get_method_takes_a_trained_regressor(small_model: Path) -> None:
+    boxes = dets([[600.0, 180.0, 650.0, 215.0], [100.0, 150.0, 300.0, 300.0]])
+    mine = LearnedDistance(small_model)(boxes, KITTI, FRAME).depth_m
+    learned = get_method("learned", model_path=small_model)
+    np.testing.assert_allclose(learned(boxes, KITTI, FRAME).depth_m, mine)
+    shipped = get_method("learned")(boxes, KITTI, FRAME).depth_m
+    assert not np.allclose(mine, shipped)  # two epochs on 30 boxes: not the shipped model
+    fused = get_method("fused", 1.3, small_model)
+    assert isinstance(fused, FusedDistance)
+    assert fused.learned.model_path == small_model and fused.ground.camera_height_m == 1.3
+    assert np.isfinite(fused(boxes, KITTI, FRAME).depth_m).all()
+    # pinhole and ground use no regressor: the same functions with or without one.
+    assert get_method("pinhole", model_path=small_model) is get_method("pinhole")
+
+
+def test_bad_regressor_file_fails_when_the_method_is_made(tmp_path: Path) -> None:
+    bad = tmp_path / "notes.onnx"
+    bad.write_text("not a model")
+    with pytest.raises(MonodistError, match="cannot load distance model") as err:
+        get_method("fused", model_path=bad)
+    assert str(bad) in str(err.value)
+
+
+def test_cli_distance_model_option(small_model: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from monodist.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "eval.json"
+    data = Path(__file__).parent / "data" / "kitti"
+    args = ["eval", "--data", str(data), "--gt-boxes", "-q", "--json", str(out)]
+    result = runner.invoke(app, [*args, "--distance-model", str(small_model)])
+    assert result.exit_code == 0, result.output
+    assert json.loads(out.read_text())["config"]["distance_model"] == str(small_model)
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"\x00" * 16)
+    result = runner.invoke(app, [*args, "--distance-model", str(bad)])
+    assert result.exit_code == 2 and str(bad) in result.output
+    assert "Traceback" not in result.output and len(result.output.strip().splitlines()) == 1
+    detect = [
+        "detect",
+        str(data / "image_2"),
+        "--calib",
+        str(data / "calib"),
+        "--out",
+        str(tmp_path),
+    ]
+    result = runner.invoke(app, [*detect, "--distance", "pinhole", "--distance-model", str(bad)])
+    assert result.exit_code == 2 and "learned or fused" in result.output

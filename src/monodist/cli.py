@@ -110,6 +110,16 @@ CameraHeightOpt = Annotated[
         show_default=False,
     ),
 ]
+DistanceModelOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="Distance regressor written by `monodist train-distance`, for the learned and fused "
+        "methods. Default: the shipped one.",
+        dir_okay=False,
+        exists=True,
+        show_default=False,
+    ),
+]
 TrackOpt = Annotated[
     bool,
     typer.Option(
@@ -272,6 +282,7 @@ def detect(
     classes: ClassesOpt = None,
     distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
     camera_height: CameraHeightOpt = None,
+    distance_model: DistanceModelOpt = None,
     device: DeviceOpt = Device.cpu,
     threads: ThreadsOpt = None,
     out: Annotated[Path, typer.Option(help="Run folder for all outputs.")] = Path("runs/detect"),
@@ -315,7 +326,8 @@ def detect(
         if not fps > 0:
             raise MonodistError(f"--fps must be a positive number, got {fps:g}")
         calibration = CalibrationSource.from_options(calib, camera, fx, fy, cx, cy, hfov)
-        method = get_method(distance.value, camera_height)
+        _check_distance_model(distance.value, distance_model)
+        method = get_method(distance.value, camera_height, distance_model)
         # Sinks write nothing until the first frame is done; VideoSink checks for PyAV now.
         sinks: list[Sink] = [CsvSink(out / "detections.csv")]
         if not no_frames:
@@ -407,6 +419,7 @@ def batch(
     classes: ClassesOpt = None,
     distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
     camera_height: CameraHeightOpt = None,
+    distance_model: DistanceModelOpt = None,
     threads: Annotated[
         int | None,
         typer.Option(
@@ -445,6 +458,11 @@ def batch(
 
         if not fps > 0:
             raise MonodistError(f"--fps must be a positive number, got {fps:g}")
+        _check_distance_model(distance.value, distance_model)
+        if distance_model is not None:  # a bad file fails here, once, not in every worker
+            from monodist.distance import get_method
+
+            get_method(distance.value, camera_height, distance_model)
         cores = default_workers()
         n_workers = workers or cores
         split = _split_classes(classes)
@@ -457,6 +475,7 @@ def batch(
             classes=None if split is None else tuple(split),
             distance=distance.value,
             camera_height_m=camera_height,
+            distance_model=None if distance_model is None else distance_model.resolve(),
             camera=camera,
             fps=fps,
             vid_stride=vid_stride,
@@ -542,6 +561,7 @@ def eval_(
     ] = False,
     distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
     camera_height: CameraHeightOpt = None,
+    distance_model: DistanceModelOpt = None,
     classes: Annotated[
         str | None,
         typer.Option(help="KITTI classes to evaluate, comma separated. Default: all five."),
@@ -595,6 +615,7 @@ def eval_(
             classes=_kitti_classes(classes),
             max_depth_m=max_depth,
             camera_height_m=camera_height,
+            distance_model=distance_model,
             conf=conf,
             imgsz=imgsz,
             threads=threads,
@@ -679,6 +700,12 @@ def _torch_available() -> None:
 
     if importlib.util.find_spec("torch") is None:
         raise MonodistError('this command needs PyTorch: pip install "monodist[train]"')
+
+
+def _check_distance_model(method: str, model: Path | None) -> None:
+    """--distance-model only means something to the methods that run the regressor."""
+    if model is not None and method not in ("learned", "fused"):
+        raise MonodistError(f"--distance-model is for --distance learned or fused, not {method}")
 
 
 def _resume_options(options: dict[str, object]) -> dict[str, object]:

@@ -23,6 +23,8 @@ from monodist.detections import Detections
 from monodist.errors import MonodistError
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     from monodist.camera import Intrinsics
 
 DistanceMethod = Callable[[Detections, "Intrinsics", tuple[int, int]], Detections]
@@ -160,12 +162,17 @@ def available_methods() -> tuple[str, ...]:
     return tuple(_METHODS)
 
 
-def get_method(name: str, camera_height_m: float | None = None) -> DistanceMethod:
+def get_method(
+    name: str, camera_height_m: float | None = None, model_path: Path | None = None
+) -> DistanceMethod:
     """The distance method called `name`; MonodistError listing the known ones otherwise.
 
     `camera_height_m` (the camera above the road) reaches the methods that use it, ground and
-    fused; None keeps KITTI's 1.65 m. pinhole and learned do not depend on it (learned was
-    trained at KITTI's height: see docs/distance-methods.md for what another height does).
+    fused; None keeps KITTI's 1.65 m. `model_path`, a regressor written by `monodist
+    train-distance`, replaces the shipped one in learned and fused; it is opened and checked
+    here, so a bad file fails before any frame is read. pinhole and learned do not depend on the
+    camera height (learned was trained at KITTI's: see docs/distance-methods.md for what another
+    height does).
     """
     if name not in _METHODS:
         known = ", ".join(_METHODS)
@@ -174,6 +181,6 @@ def get_method(name: str, camera_height_m: float | None = None) -> DistanceMetho
         raise MonodistError(f"camera height must be a positive number of metres: {camera_height_m}")
     module_name, _, function = _METHODS[name].partition(":")
     module = importlib.import_module(module_name)
-    if camera_height_m is not None and hasattr(module, "at_camera_height"):
-        return module.at_camera_height(camera_height_m)
+    if (camera_height_m is not None or model_path is not None) and hasattr(module, "configured"):
+        return module.configured(camera_height_m, model_path)
     return getattr(module, function)

@@ -76,6 +76,7 @@ class EvalConfig:
     classes: tuple[str, ...] = kitti.DEFAULT_CLASSES
     max_depth_m: float = 80.0
     camera_height_m: float | None = None
+    distance_model: Path | None = None  # a train-distance regressor for learned and fused
     conf: float = 0.25
     imgsz: int | None = None
     threads: int | None = None
@@ -277,7 +278,8 @@ def evaluate(
     layout = kitti.find_layout(config.data)
     frames = kitti.labelled_frames(config.data, need_images=not config.gt_boxes)
     methods: dict[str, DistanceMethod] = {
-        name: get_method(name, config.camera_height_m) for name in available_methods()
+        name: get_method(name, config.camera_height_m, config.distance_model)
+        for name in available_methods()
     }
     detector = None
     if config.model is not None:

@@ -43,6 +43,7 @@ class DetectOptions:
     classes: tuple[str, ...] | None = None
     distance: str = "fused"
     camera_height_m: float | None = None
+    distance_model: Path | None = None  # a train-distance regressor instead of the shipped one
     camera: str = "P2"
     fps: float = 10.0
     vid_stride: int = 1
@@ -141,7 +142,8 @@ def _stages(options: DetectOptions) -> tuple:
         classes=options.classes,
         threads=options.threads,
     )
-    return detector, get_method(options.distance, options.camera_height_m)
+    method = get_method(options.distance, options.camera_height_m, options.distance_model)
+    return detector, method
 
 
 def process_input(

@@ -28,12 +28,15 @@ import numpy as np
 
 from monodist.depth.features import CLASSES, border_cuts, class_indices
 from monodist.depth.ground import GroundDistance
-from monodist.depth.learned import LearnedDistance, default_learned
+from monodist.depth.ground import configured as ground_configured
+from monodist.depth.learned import LearnedDistance, default_learned, learned_from
 from monodist.depth.result import with_depth
 from monodist.detections import Detections
 from monodist.distance import KITTI_HEIGHTS
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     from monodist.camera import Intrinsics
 
 CUES = ("pinhole", "ground", "learned")
@@ -192,6 +195,9 @@ def fused(dets: Detections, intrinsics: Intrinsics, frame_wh: tuple[int, int]) -
     return default_fused()(dets, intrinsics, frame_wh)
 
 
-def at_camera_height(camera_height_m: float) -> FusedDistance:
-    """The shipped fusion with a flat-ground cue for a camera `camera_height_m` above the road."""
-    return FusedDistance(default_learned(), GroundDistance(camera_height_m=camera_height_m))
+def configured(camera_height_m: float | None, model_path: Path | None) -> FusedDistance:
+    """The fusion with the regressor at `model_path` (None: the shipped one, whose metadata
+    carry the calibration) and a flat-ground cue for a camera `camera_height_m` above the road
+    (None: KITTI's 1.65 m)."""
+    learned = default_learned() if model_path is None else learned_from(model_path)
+    return FusedDistance(learned, ground_configured(camera_height_m))

@@ -25,6 +25,8 @@ from monodist.depth.result import with_depth
 from monodist.detections import Detections
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     from monodist.camera import Intrinsics
 
 # KITTI's colour cameras sit 1.65 m above the road (Geiger et al., IJRR 2013, sensor setup).
@@ -83,6 +85,9 @@ def ground(dets: Detections, intrinsics: Intrinsics, frame_wh: tuple[int, int]) 
     return GroundDistance()(dets, intrinsics, frame_wh)
 
 
-def at_camera_height(camera_height_m: float) -> GroundDistance:
-    """The ground method for a camera `camera_height_m` above the road (other defaults kept)."""
+def configured(camera_height_m: float | None, model_path: Path | None = None) -> GroundDistance:
+    """The ground method for a camera `camera_height_m` above the road (None: KITTI's); it uses
+    no regressor, so `model_path` is not its concern."""
+    if camera_height_m is None:
+        return GroundDistance()
     return GroundDistance(camera_height_m=camera_height_m)

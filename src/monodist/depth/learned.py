@@ -130,6 +130,20 @@ def default_learned() -> LearnedDistance:
     return LearnedDistance()
 
 
+def learned_from(model_path: Path) -> LearnedDistance:
+    """LearnedDistance of the regressor at `model_path`, opened and checked now (a bad file is
+    a MonodistError naming it before any frame is read)."""
+    method = LearnedDistance(model_path)
+    method._load()
+    return method
+
+
+def configured(camera_height_m: float | None, model_path: Path | None) -> LearnedDistance:
+    """The learned method with the regressor at `model_path` (None: the shipped one). It does
+    not use the camera height (see get_method)."""
+    return default_learned() if model_path is None else learned_from(model_path)
+
+
 def learned(dets: Detections, intrinsics: Intrinsics, frame_wh: tuple[int, int]) -> Detections:
     """DistanceMethod: `default_learned()(dets, intrinsics, frame_wh)`."""
     return default_learned()(dets, intrinsics, frame_wh)
