@@ -28,7 +28,6 @@ import numpy as np
 
 from monodist.depth.features import CLASSES, border_cuts, class_indices
 from monodist.depth.ground import GroundDistance
-from monodist.depth.ground import configured as ground_configured
 from monodist.depth.learned import LearnedDistance, default_learned, learned_from
 from monodist.depth.result import with_depth
 from monodist.detections import Detections
@@ -200,4 +199,6 @@ def configured(camera_height_m: float | None, model_path: Path | None) -> FusedD
     carry the calibration) and a flat-ground cue for a camera `camera_height_m` above the road
     (None: KITTI's 1.65 m)."""
     learned = default_learned() if model_path is None else learned_from(model_path)
-    return FusedDistance(learned, ground_configured(camera_height_m))
+    if camera_height_m is None:
+        return FusedDistance(learned, GroundDistance())
+    return FusedDistance(learned, GroundDistance(camera_height_m=camera_height_m))

@@ -85,7 +85,7 @@ def ground(dets: Detections, intrinsics: Intrinsics, frame_wh: tuple[int, int]) 
     return GroundDistance()(dets, intrinsics, frame_wh)
 
 
-def configured(camera_height_m: float | None, model_path: Path | None = None) -> GroundDistance:
+def configured(camera_height_m: float | None, model_path: Path | None) -> GroundDistance:
     """The ground method for a camera `camera_height_m` above the road (None: KITTI's); it uses
     no regressor, so `model_path` is not its concern."""
     if camera_height_m is None:
