@@ -17,6 +17,9 @@ script measures why, on the shipped regressor's own split:
 3. Frame oracle. The held-out residual corrected by the mean residual of the *other* cars of the
    same frame, with the labels' depths, at the best weight of a grid (0 included): the most a
    per-frame correction (pitch, road slope, horizon from the other boxes) could give.
+4. Twins. Labelled Car boxes (all drives) whose four edges, as viewing rays in the pixels of
+   one KITTI camera, lie within a few pixels of a box from *another* drive: how far apart are
+   their depths? The same box at different depths is ambiguity no method of the box removes.
 
 KITTI labels: (c) KITTI Vision Benchmark Suite (Geiger, Lenz, Urtasun, CVPR 2012), CC BY-NC-SA.
 
@@ -105,6 +108,43 @@ def oracles(cars: LabelBoxes, model: LearnedDistance) -> dict:
     }
 
 
+def twins(cars: LabelBoxes, max_boxes: int = 4000) -> dict:
+    """Median |z_twin / z - 1| over boxes that have twins from other drives (see docstring)."""
+    f = 721.5  # KITTI P2's focal length: edges as rays, in its pixels
+    rays = (
+        np.stack(
+            [
+                (cars.xyxy[:, 0] - cars.cx) / cars.fx,
+                (cars.xyxy[:, 1] - cars.cy) / cars.fy,
+                (cars.xyxy[:, 2] - cars.cx) / cars.fx,
+                (cars.xyxy[:, 3] - cars.cy) / cars.fy,
+            ],
+            axis=1,
+        )
+        * f
+    )
+    cut = border_cuts(cars.xyxy, cars.frame_wh).any(1)
+    groups = {
+        "0-10 m, cut by the border": ((cars.depth_m <= 10) & cut, 3.0),
+        "0-10 m, whole": ((cars.depth_m <= 10) & ~cut, 3.0),
+        "40-80 m": (cars.depth_m > 40, 1.0),
+    }
+    out = {}
+    for name, (sel, tol_px) in groups.items():
+        idx = np.flatnonzero(sel)[:max_boxes]
+        r, z, drive = rays[idx], cars.depth_m[idx], cars.drive[idx]
+        gap = np.abs(r[:, None, :] - r[None, :, :]).max(2)  # (n, n) largest edge difference
+        close = (gap <= tol_px) & (drive[:, None] != drive[None, :])
+        spread = [np.median(np.abs(z[c] / z[i] - 1)) for i, c in enumerate(close) if c.any()]
+        out[name] = {
+            "boxes": len(idx),
+            "with_twins": len(spread),
+            "tolerance_px": tol_px,
+            "median_rel_depth_gap": float(np.median(spread)) if spread else None,
+        }
+    return out
+
+
 def markdown(result: dict) -> str:
     rows = [
         ("target", {**TARGETS, "n": "-", "abs_rel_gt20": None}),
@@ -128,8 +168,18 @@ def markdown(result: dict) -> str:
     weight = result["held_out"]["frame_oracle"]["weight"]
     lines.append(
         f"\nUncut held-out cars: correlation of the log residual with -log(H / median H) "
-        f"{corr:.2f}. Frame correction weight: {weight:.1f}."
+        f"{corr:.2f}. Frame correction weight: {weight:.1f}.\n"
     )
+    lines += [
+        "| Car boxes with a twin from another drive | boxes | with twins | edges within | "
+        "median depth gap |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, t in result["twins"].items():
+        gap = "-" if t["median_rel_depth_gap"] is None else f"{t['median_rel_depth_gap']:.1%}"
+        lines.append(
+            f"| {name} | {t['boxes']} | {t['with_twins']} | {t['tolerance_px']:g} px | {gap} |"
+        )
     return "\n".join(lines)
 
 
@@ -150,6 +200,9 @@ def main() -> None:
     ok = (boxes.depth_m >= cfg["min_depth_m"]) & (boxes.depth_m <= cfg["max_depth_m"])
     result = {
         "held_out": oracles(_cars(boxes[held]), model),
+        "twins": twins(
+            boxes[(boxes.cls == CLASSES.index("Car")) & (boxes.depth_m > 0) & (boxes.depth_m <= 80)]
+        ),
         "capacity_in_sample": capacity_floor(boxes[ok & ~held]),
     }
     print(markdown(result))
