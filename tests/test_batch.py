@@ -187,29 +187,33 @@ def big_archive(root: Path, n: int = 12) -> Path:
     return root
 
 
+def _default_sigint() -> None:
+    # A shell without job control starts background jobs with SIGINT ignored, and Python keeps
+    # an inherited SIG_IGN (no KeyboardInterrupt): give the run the terminal's default.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_batch(root: Path, out: Path, model: Path, *extra: str) -> subprocess.Popen:
     command = [sys.executable, "-m", "monodist", "batch", str(root), "--out", str(out)]
     command += ["--model", str(model), "--workers", "1", "--threads", "1", "-q", *extra]
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=_default_sigint,
+    )
 
 
-def interrupted_run(root: Path, out: Path, model: Path, how: str) -> int | None:
-    """Start a run, interrupt it once two inputs are in its manifest; its exit status, or None
-    when it finished before the signal went out (a starved test process on a busy machine)."""
-    process = start_batch(root, out, model)
+def wait_for_lines(out: Path, n: int, process: subprocess.Popen, timeout: float = 60) -> None:
     manifest = out / "manifest.jsonl"
-    deadline = time.monotonic() + 60
-    while not (manifest.is_file() and manifest.read_text().count("\n") >= 2):
-        assert time.monotonic() < deadline, "no progress"
-        if process.poll() is not None:
-            return None
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if manifest.is_file() and manifest.read_text().count("\n") >= n:
+            return
+        assert process.poll() is None, "the run ended before it could be interrupted"
         time.sleep(0.01)
-    if how == "kill -9":
-        process.kill()
-    else:
-        process.send_signal(signal.SIGINT)
-    status = process.wait(timeout=60)
-    return None if status == 0 and len(lines(manifest)) == 12 else status
+    raise AssertionError("no progress")
 
 
 @pytest.mark.parametrize("how", ["kill -9", "ctrl-c"])
@@ -220,12 +224,15 @@ def test_resume_after_a_real_interruption_equals_a_clean_run(
     clean = tmp_path / "clean"
     assert start_batch(root, clean, model).wait(timeout=300) == 0
 
-    for attempt in range(3):  # a run that beat the signal proves nothing: again, afresh
-        out = tmp_path / f"out{attempt}"
-        status = interrupted_run(root, out, model, how)
-        if status is not None:
-            break
-    assert status == (-signal.SIGKILL if how == "kill -9" else 130)
+    out = tmp_path / "out"
+    process = start_batch(root, out, model)
+    wait_for_lines(out, 2, process)
+    if how == "kill -9":
+        process.kill()
+        assert process.wait(timeout=30) == -signal.SIGKILL
+    else:
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=60) == 130
     done_before = len(lines(out / "manifest.jsonl"))
     assert 2 <= done_before < 12  # really interrupted mid-run
 
