@@ -110,19 +110,9 @@ def oracles(cars: LabelBoxes, model: LearnedDistance) -> dict:
 
 def twins(cars: LabelBoxes, max_boxes: int = 4000) -> dict:
     """Median |z_twin / z - 1| over boxes that have twins from other drives (see docstring)."""
-    f = 721.5  # KITTI P2's focal length: edges as rays, in its pixels
-    rays = (
-        np.stack(
-            [
-                (cars.xyxy[:, 0] - cars.cx) / cars.fx,
-                (cars.xyxy[:, 1] - cars.cy) / cars.fy,
-                (cars.xyxy[:, 2] - cars.cx) / cars.fx,
-                (cars.xyxy[:, 3] - cars.cy) / cars.fy,
-            ],
-            axis=1,
-        )
-        * f
-    )
+    centre = np.stack([cars.cx, cars.cy, cars.cx, cars.cy], axis=1)
+    focal = np.stack([cars.fx, cars.fy, cars.fx, cars.fy], axis=1)
+    rays = (cars.xyxy - centre) / focal * 721.5  # (N, 4) edges as rays, in KITTI P2 pixels
     cut = border_cuts(cars.xyxy, cars.frame_wh).any(1)
     groups = {
         "0-10 m, cut by the border": ((cars.depth_m <= 10) & cut, 3.0),
@@ -131,7 +121,7 @@ def twins(cars: LabelBoxes, max_boxes: int = 4000) -> dict:
     }
     out = {}
     for name, (sel, tol_px) in groups.items():
-        idx = np.flatnonzero(sel)[:max_boxes]
+        idx = np.flatnonzero(sel)[:max_boxes]  # the first ones in load order: memory is n^2
         r, z, drive = rays[idx], cars.depth_m[idx], cars.drive[idx]
         gap = np.abs(r[:, None, :] - r[None, :, :]).max(2)  # (n, n) largest edge difference
         close = (gap <= tol_px) & (drive[:, None] != drive[None, :])
