@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from monodist.depth.dataset import LabelBoxes, is_holdout, load_kitti_boxes
-from monodist.depth.features import CLASSES, border_cuts, box_features
+from monodist.depth.features import CLASSES, border_cuts
 from monodist.depth.learned import LearnedDistance
 from monodist.depth.metrics import binned_metrics
 
@@ -58,9 +58,8 @@ def _summary(m: dict) -> dict:
 
 
 def _cars(b: LabelBoxes) -> LabelBoxes:
-    """Object-layout Car boxes with 0 < z <= 80 m, as the benchmarks count them."""
-    obj = np.char.startswith(b.frame.astype(str), "object/")
-    return b[obj & (b.cls == CLASSES.index("Car")) & (b.depth_m > 0) & (b.depth_m <= 80)]
+    """Car boxes with 0 < z <= 80 m, as the benchmarks count them."""
+    return b[(b.cls == CLASSES.index("Car")) & (b.depth_m > 0) & (b.depth_m <= 80)]
 
 
 def capacity_floor(train: LabelBoxes) -> dict:
@@ -75,10 +74,7 @@ def capacity_floor(train: LabelBoxes) -> dict:
     )
     x, y = reg.training_arrays(train, cfg, np.random.default_rng(cfg.seed))
     model = reg._fit(x, y, cfg, lambda _: None)
-    cars = _cars(train)
-    feats = box_features(cars.xyxy, cars.cls, cars.intrinsics, cars.frame_wh)
-    pred = np.exp(reg._predict(model, feats)[:, 0])
-    return _summary(binned_metrics(pred, cars.depth_m))
+    return _summary(reg.evaluate_cars(model, train[train.in_object_layout]))
 
 
 def oracles(cars: LabelBoxes, model: LearnedDistance) -> dict:
@@ -189,10 +185,8 @@ def main() -> None:
     held = is_holdout(boxes.drive, split["fraction"], split["seed"])
     ok = (boxes.depth_m >= cfg["min_depth_m"]) & (boxes.depth_m <= cfg["max_depth_m"])
     result = {
-        "held_out": oracles(_cars(boxes[held]), model),
-        "twins": twins(
-            boxes[(boxes.cls == CLASSES.index("Car")) & (boxes.depth_m > 0) & (boxes.depth_m <= 80)]
-        ),
+        "held_out": oracles(_cars(boxes[held & boxes.in_object_layout]), model),
+        "twins": twins(_cars(boxes)),
         "capacity_in_sample": capacity_floor(boxes[ok & ~held]),
     }
     print(markdown(result))

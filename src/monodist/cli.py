@@ -211,8 +211,11 @@ def _quiet_opencv() -> None:
 
 
 def _tracking_options(
-    lane_half_width: float, ttc_caution: float, ttc_danger: float, min_distance: float
-) -> TrackingOptions:
+    track: bool, lane_half_width: float, ttc_caution: float, ttc_danger: float, min_distance: float
+) -> TrackingOptions | None:
+    """The tracking stage's options, or None with --no-track."""
+    if not track:
+        return None
     from monodist.track.stage import TrackingOptions
     from monodist.track.warning import WarningConfig
 
@@ -344,11 +347,7 @@ def detect(
             threads=threads,
             device=device.value,
         )
-        tracking = (
-            _tracking_options(lane_half_width, ttc_caution, ttc_danger, min_distance)
-            if track
-            else None
-        )
+        tracking = _tracking_options(track, lane_half_width, ttc_caution, ttc_danger, min_distance)
         summary = pipeline.run(
             sources,
             detector,
@@ -482,10 +481,8 @@ def batch(
             max_frames=max_frames,
             save_video=save_video,
             threads=threads or max(1, cores // n_workers),
-            tracking=(
-                _tracking_options(lane_half_width, ttc_caution, ttc_danger, min_distance)
-                if track
-                else None
+            tracking=_tracking_options(
+                track, lane_half_width, ttc_caution, ttc_danger, min_distance
             ),
         )
         if calib is not None:

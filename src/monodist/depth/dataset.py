@@ -101,6 +101,12 @@ class LabelBoxes:
     def frame_wh(self) -> tuple[np.ndarray, np.ndarray]:
         return self.frame_w, self.frame_h
 
+    @property
+    def in_object_layout(self) -> np.ndarray:
+        """(N,) bool: the box is a label of an object-layout frame (frame "object/<id>"), not
+        one of a tracking sequence's frames, which repeat each car many times."""
+        return np.char.startswith(self.frame.astype(str), "object/")
+
     @classmethod
     def concat(cls, parts: Iterable[LabelBoxes]) -> LabelBoxes:
         parts = list(parts)

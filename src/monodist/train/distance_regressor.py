@@ -395,7 +395,7 @@ def train_distance(
 
     # Held-out figures come from object-layout frames only, one box per real label, all depths
     # (as benchmarks/bench_distance.py counts them).
-    test = boxes[held & np.char.startswith(boxes.frame.astype(str), "object/")]
+    test = boxes[held & boxes.in_object_layout]
     report = TrainReport(
         config=asdict(cfg),
         data_dirs=[str(d) for d in data_dirs],
