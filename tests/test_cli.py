@@ -179,9 +179,9 @@ def test_bad_model_exits_2(tmp_path: Path, content: bytes | None) -> None:
 
 
 def test_no_default_model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr("monodist.detector.default_model_path", lambda: None)
+    monkeypatch.setattr("monodist.detector.default_model_path", lambda precision="fp32": None)
     result = detect(KITTI_PNG, "--calib", KITTI_CALIB, "--out", tmp_path / "run")
-    assert_one_line_error(result, "no default model is installed; pass --model FILE")
+    assert_one_line_error(result, "no default model is installed (", "); pass --model FILE")
 
 
 def test_unknown_class_exits_2(tmp_path: Path, model: Path) -> None:

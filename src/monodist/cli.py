@@ -140,6 +140,23 @@ MinDistanceOpt = Annotated[
     ),
 ]
 DeviceOpt = Annotated[Device, typer.Option(help="Run the model on cpu, cuda or auto.")]
+
+
+class Precision(StrEnum):
+    """Which shipped model runs: auto picks int8 where the CPU has VNNI (monodist.cpu)."""
+
+    auto = "auto"
+    fp32 = "fp32"
+    int8 = "int8"
+
+
+PrecisionOpt = Annotated[
+    Precision,
+    typer.Option(
+        help="Precision of the shipped model: auto takes int8 where the CPU has VNNI "
+        "(about 2x faster there, same accuracy), else fp32. Not with --model."
+    ),
+]
 ThreadsOpt = Annotated[
     int | None,
     typer.Option(min=1, help="onnxruntime threads. Default: all cores.", show_default=False),
@@ -233,15 +250,22 @@ def _split_classes(value: str | None) -> list[str] | None:
     return names
 
 
-def _model_path(model: Path | None) -> Path:
+def _model_path(model: Path | None, precision: Precision = Precision.auto) -> tuple[Path, str]:
+    """The model file to run and how it was chosen, e.g. 'int8 (VNNI)' for the shipped one."""
     if model is not None:
-        return model
+        if precision != Precision.auto:
+            raise MonodistError("--precision picks a shipped model; with --model the file decides")
+        return model, "given"
+    from monodist.cpu import choose_precision, cpu_features
     from monodist.detector import default_model_path
 
-    found = default_model_path()
+    choice = choose_precision(precision.value, cpu_features())
+    found = default_model_path(choice.precision)
     if found is None:
-        raise MonodistError("no default model is installed; pass --model FILE")
-    return found
+        raise MonodistError(
+            f"no default model is installed ({choice.label()}); pass --model FILE"
+        )
+    return found, choice.label()
 
 
 @app.command()
@@ -255,6 +279,7 @@ def detect(
         ),
     ],
     model: ModelOpt = None,
+    precision: PrecisionOpt = Precision.auto,
     names: NamesOpt = None,
     calib: Annotated[
         Path | None,
@@ -337,8 +362,9 @@ def detect(
             sinks.append(FrameSink(out / "frames"))
         if save_video:
             sinks.append(VideoSink(out))
+        model_file, chosen = _model_path(model, precision)
         detector = OnnxDetector(
-            _model_path(model),
+            model_file,
             names=None if names is None else read_names_file(names),
             imgsz=imgsz,
             conf=conf,
@@ -363,7 +389,7 @@ def detect(
         if summary.frames == 0 and summary.failed and not summary.interrupted:
             raise typer.Exit(summary.exit_code)  # each failure has been printed already
         if not quiet or summary.interrupted:
-            typer.echo(summary.line())
+            typer.echo(f"{summary.line()}; model {model_file.name}, {chosen}")
         raise typer.Exit(summary.exit_code)
 
 
@@ -410,6 +436,7 @@ def batch(
         ),
     ] = None,
     model: ModelOpt = None,
+    precision: PrecisionOpt = Precision.auto,
     names: NamesOpt = None,
     camera: CameraOpt = "P2",
     imgsz: ImgszOpt = None,
@@ -465,8 +492,10 @@ def batch(
         cores = default_workers()
         n_workers = workers or cores
         split = _split_classes(classes)
+        model_file, chosen = _model_path(model, precision)
         options = DetectOptions(
-            model=_model_path(model).resolve(),
+            model=model_file.resolve(),
+            precision=chosen,
             names=None if names is None else tuple(read_names_file(names)),
             imgsz=imgsz,
             conf=conf,
@@ -549,6 +578,7 @@ def eval_(
             show_default=False,
         ),
     ] = None,
+    precision: PrecisionOpt = Precision.auto,
     gt_boxes: Annotated[
         bool,
         typer.Option(
@@ -604,9 +634,11 @@ def eval_(
 
         if gt_boxes and model is not None:
             raise MonodistError("--gt-boxes runs no detector: leave out --model")
+        model_file, chosen = (None, "") if gt_boxes else _model_path(model, precision)
         config = EvalConfig(
             data=data,
-            model=None if gt_boxes else _model_path(model),
+            model=model_file,
+            precision=chosen,
             gt_boxes=gt_boxes,
             distance=distance.value,
             classes=_kitti_classes(classes),
@@ -747,7 +779,11 @@ def train(
     ] = None,
     init: Annotated[
         Path | None,
-        typer.Option(help="Start from the matching tensors of this checkpoint.", dir_okay=False),
+        typer.Option(
+            help="Start from the matching tensors of this checkpoint; 'default' is the shipped "
+            "detector (fine-tune it on your data).",
+            dir_okay=False,
+        ),
     ] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue OUT/last.pt.")] = False,
     split: Annotated[
@@ -772,6 +808,20 @@ def train(
     assign: Annotated[Assign | None, typer.Option(help="Label assignment. Default: ota.")] = None,
     val_every: Annotated[
         int | None, typer.Option(min=1, help="Validate every N epochs. Default: 1.")
+    ] = None,
+    val_data: Annotated[
+        Path | None,
+        typer.Option(
+            help="Validate on this KITTI folder and train on all of --data (no split).",
+            file_okay=False, exists=True,
+        ),
+    ] = None,
+    paste_positions: Annotated[
+        Path | None,
+        typer.Option(
+            help="Copy-paste vehicle crops at these boxes (x1 y1 x2 y2 as frame fractions a line).",
+            dir_okay=False, exists=True,
+        ),
     ] = None,
     quiet: QuietOpt = False,
     debug: DebugOpt = False,
@@ -800,6 +850,8 @@ def train(
             "mosaic": mosaic,
             "assign": None if assign is None else assign.value,
             "val_every": val_every,
+            "val_data": val_data,
+            "paste_positions": paste_positions,
         }
         options = {key: value for key, value in given.items() if value is not None}
         if resume:

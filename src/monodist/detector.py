@@ -44,11 +44,12 @@ def read_names_file(path: Path) -> tuple[str, ...]:
     return names
 
 
-def default_model_path() -> Path | None:
-    """The shipped default detector (`models/default.onnx`), or None if not installed."""
+def default_model_path(precision: str = "fp32") -> Path | None:
+    """The shipped default detector (`models/default.onnx`, or its int8 copy
+    `default-int8.onnx`), or None if not installed."""
     from monodist.models import shipped_model
 
-    return shipped_model("default.onnx")
+    return shipped_model("default-int8.onnx" if precision == "int8" else "default.onnx")
 
 
 def _providers(device: str, available: Sequence[str]) -> tuple[list[Any], bool]:

@@ -71,6 +71,7 @@ class EvalConfig:
 
     data: Path
     model: Path | None = None
+    precision: str = ""  # how the model was chosen, e.g. "fp32 (no VNNI)"
     gt_boxes: bool = False
     distance: str = "fused"
     classes: tuple[str, ...] = kitti.DEFAULT_CLASSES
@@ -272,8 +273,13 @@ def evaluate(
     config: EvalConfig,
     progress: Callable[[Sequence[kitti.LabelledFrame]], Sequence[kitti.LabelledFrame]]
     | None = None,
+    detector: Callable[[np.ndarray], Detections] | None = None,
 ) -> EvalResult:
-    """Run the evaluation `config` describes. `progress` may wrap the frame list (a tqdm bar)."""
+    """Run the evaluation `config` describes. `progress` may wrap the frame list (a tqdm bar).
+
+    `detector` (a BGR image -> Detections callable, run at the AP thresholds) replaces
+    `config.model`, so any detector (a teacher, an ensemble) is scored by the same code.
+    """
     start = time.perf_counter()
     layout = kitti.find_layout(config.data)
     frames = kitti.labelled_frames(config.data, need_images=not config.gt_boxes)
@@ -281,8 +287,7 @@ def evaluate(
         name: get_method(name, config.camera_height_m, config.distance_model)
         for name in available_methods()
     }
-    detector = None
-    if config.model is not None:
+    if detector is None and config.model is not None:
         from monodist.detector import OnnxDetector
 
         detector = OnnxDetector(

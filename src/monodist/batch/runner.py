@@ -21,6 +21,7 @@ from monodist.batch.discover import BatchInput, Discovery, discover
 from monodist.batch.engines import run_local, run_ray
 from monodist.batch.manifest import COMPLETE, ManifestWriter, read_manifest, write_summary
 from monodist.batch.task import DetectOptions, InputResult, InputTask
+from monodist.cpu import cpu_features
 from monodist.errors import MonodistError
 
 
@@ -88,7 +89,7 @@ def _task(item: BatchInput, out: Path) -> InputTask:
     return InputTask(item.rel, item.kind, str(item.path), calib, str(out_dir))
 
 
-def _entry(item: BatchInput, result: InputResult) -> dict:
+def _entry(item: BatchInput, result: InputResult, options: DetectOptions) -> dict:
     try:
         size, mtime = item.fingerprint()
     except OSError:  # removed while the run went on: --resume will not take it as unchanged
@@ -99,6 +100,9 @@ def _entry(item: BatchInput, result: InputResult) -> dict:
     prefix = "" if item.rel == "." else f"{item.rel}/"
     entry["outputs"] = [prefix + name for name in result.outputs]
     entry["calib"] = None if item.calib is None else str(item.calib)
+    entry["model"] = options.model.name
+    entry["precision"] = options.precision
+    entry["cpu"] = cpu_features().describe()  # so figures can be traced to hardware
     return entry
 
 
@@ -157,7 +161,7 @@ def run_batch(config: BatchConfig) -> BatchSummary:
             else:
                 results = run_local(tasks, config.options, config.workers, bar and bar.event)
             for result in results:
-                entry = _entry(items[result.rel], result)
+                entry = _entry(items[result.rel], result, config.options)
                 manifest.append(entry)
                 by_rel[result.rel] = entry
                 if bar is not None:

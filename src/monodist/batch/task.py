@@ -36,6 +36,7 @@ class DetectOptions:
     """What every input is run with: detect's model, distance and output options."""
 
     model: Path
+    precision: str = ""  # how the model was chosen, e.g. "int8 (VNNI)" (in every manifest line)
     names: tuple[str, ...] | None = None
     imgsz: int | None = None
     conf: float = 0.25

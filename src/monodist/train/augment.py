@@ -29,6 +29,7 @@ class AugmentConfig:
     scale: float = 0.5  # random scale in [1 - scale, 1 + scale] around the letterbox scale
     translate: float = 0.1  # random shift up to this fraction of the canvas
     mosaic: float = 0.0  # probability of a 4-image mosaic
+    paste_max: int = 3  # copy-paste: up to this many vehicle crops per wide (KITTI-shaped) frame
 
 
 @dataclass(frozen=True)
@@ -179,3 +180,72 @@ def canvas_placement(
     r = rng.uniform(1 - config.scale, 1 + config.scale)
     tx, ty = rng.uniform(-config.translate, config.translate, 2) * (dw, dh)
     return _placement(canvas_wh, r, dw / 2 - cw / 2 * r + tx, dh / 2 - ch / 2 * r + ty)
+
+
+def copy_paste(
+    rng: np.random.Generator,
+    canvas: np.ndarray,
+    crops: list[np.ndarray],
+    positions: np.ndarray,
+    occupied: np.ndarray,
+    max_overlap: float = 0.1,
+    tries: int = 10,
+    zoom: tuple[float, float] = (0.5, 1.25),
+) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Paste vehicle crops where real labels put vehicles, without covering what is there.
+
+    positions: (P, 4) xyxy boxes of real vehicles as fractions of their frame (KITTI's labels),
+    so a crop lands at a plausible place and size: the crop is scaled to the drawn box's height,
+    keeps its own aspect and stands on the box's bottom edge. Crops come at canvas scale, and
+    only positions that resize a crop by a factor within `zoom` are drawn (a far car blown up
+    to a near one would be a blur no camera makes). A draw is refused when the pasted box and
+    any occupied box (targets, ignore regions, earlier pastes) cover more than `max_overlap` of
+    either's area, or when it leaves the canvas. Returns the canvas (a copy when anything was
+    pasted), the pasted boxes (K, 4) in canvas pixels and which crops they are.
+    """
+    height, width = canvas.shape[:2]
+    scale = np.array([width, height, width, height], np.float32)
+    taken = np.asarray(occupied, np.float32).reshape(-1, 4)
+    pasted, which = [], []
+    for k, crop in enumerate(crops):
+        ch, cw = crop.shape[:2]
+        heights = (positions[:, 3] - positions[:, 1]) * height
+        fits = np.flatnonzero((heights >= zoom[0] * ch) & (heights <= zoom[1] * ch))
+        if ch < 2 or cw < 2 or not len(fits):
+            continue
+        for _ in range(tries):
+            x1, y1, x2, y2 = positions[fits[rng.integers(0, len(fits))]] * scale
+            box_h = y2 - y1
+            box_w = box_h * cw / ch
+            cx = (x1 + x2) / 2
+            box = np.array([cx - box_w / 2, y2 - box_h, cx + box_w / 2, y2], np.float32)
+            if box_h < 8 or box[0] < 0 or box[1] < 0 or box[2] > width or box[3] > height:
+                continue
+            if _overlap(box, taken) > max_overlap:
+                continue
+            if not pasted:
+                canvas = canvas.copy()
+            bx1, by1, bx2, by2 = np.round(box).astype(int).tolist()
+            bw, bh = max(1, bx2 - bx1), max(1, by2 - by1)
+            bw, bh = min(bw, width - bx1), min(bh, height - by1)
+            canvas[by1 : by1 + bh, bx1 : bx1 + bw] = cv2.resize(
+                crop, (bw, bh), interpolation=cv2.INTER_AREA if bh < ch else cv2.INTER_LINEAR
+            )
+            placed = np.array([bx1, by1, bx1 + bw, by1 + bh], np.float32)
+            taken = np.concatenate([taken, placed[None]])
+            pasted.append(placed)
+            which.append(k)
+            break
+    return canvas, np.array(pasted, np.float32).reshape(-1, 4), which
+
+
+def _overlap(box: np.ndarray, others: np.ndarray) -> float:
+    """Largest share of either box's area that `box` and one of `others` (N, 4) share."""
+    if not len(others):
+        return 0.0
+    iw = np.minimum(box[2], others[:, 2]) - np.maximum(box[0], others[:, 0])
+    ih = np.minimum(box[3], others[:, 3]) - np.maximum(box[1], others[:, 1])
+    inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
+    area = (box[2] - box[0]) * (box[3] - box[1])
+    areas = (others[:, 2] - others[:, 0]) * (others[:, 3] - others[:, 1])
+    return float((inter / np.maximum(np.minimum(area, areas), 1e-6)).max())

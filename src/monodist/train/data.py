@@ -1,9 +1,14 @@
 """KITTI object frames as a torch Dataset: the paper's 7:3 split, letterboxing, augmentation.
 
-All frames of a dataset are letterboxed onto one stride-aligned rectangle, not a square: the
-long side is `imgsz` and the short side the smallest multiple of the stride that holds every
-frame (KITTI's 1242x375 frames give 640x224 at imgsz 640, 1248x384 at 1248), so batches stack
-without per-batch shapes and no compute is spent on padding.
+Each frame is letterboxed onto a stride-aligned rectangle, not a square: the long side is
+`imgsz` and the short side the smallest multiple of the stride that holds the frame (KITTI's
+1242x375 frames give 640x224 at imgsz 640, 1248x384 at 1248; a 16:9 dashcam frame 640x384), the
+sizes `monodist detect` runs at, so no compute is spent on padding. Frames of one rectangle form
+a bucket and `BucketBatchSampler` draws each batch from one bucket, so batches stack. Passing
+`shape` puts every frame on that one rectangle instead.
+
+Decoded images are kept in memory at the largest size augmentation asks for (1 + scale times
+the letterbox scale), so a frame is decoded once per worker, not once per epoch.
 
 Labels are read and checked when the dataset is built (field counts, numbers, boxes inside
 their image), so a broken dataset fails before the first step, naming the file. Augmentation
@@ -14,7 +19,7 @@ whatever the worker count, which is what makes `--resume` exact.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -22,7 +27,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 
 from monodist import kitti
 from monodist.ap import GroundTruth
@@ -33,6 +38,7 @@ from monodist.train.augment import (
     Placement,
     canvas_placement,
     clip_boxes,
+    copy_paste,
     hflip,
     hsv_jitter,
     letterbox_placement,
@@ -172,14 +178,33 @@ class KittiDataset(Dataset[Sample]):
         shape: tuple[int, int] | None = None,
         seed: int = 0,
         stride: int = 32,
+        paste_positions: np.ndarray | None = None,
     ) -> None:
         self.root = Path(root)
         self.classes = tuple(classes)
         self.frames = load_frames(self.root, frame_ids, self.classes, ignore_types)
-        self.shape = shape or input_shape([f.size for f in self.frames], imgsz, stride)
+        self.shapes = [shape or input_shape([f.size], imgsz, stride) for f in self.frames]
         self.augment = augment
         self.seed = seed
         self.epoch = 0
+        self._cache: dict[int, np.ndarray] = {}
+        self._buckets: dict[tuple[int, int], list[int]] = {}
+        for i, hw in enumerate(self.shapes):
+            self._buckets.setdefault(hw, []).append(i)
+        # Copy-paste: vehicle crops of this dataset's own frames, pasted where KITTI labels put
+        # vehicles (normalised xyxy rows), on frames of KITTI's wide shape only.
+        self.paste_positions = paste_positions
+        self._crops = _crop_bank(self.frames, self.classes) if paste_positions is not None else []
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """The largest rectangle (h, w) of any frame."""
+        return max(h for h, _ in self.shapes), max(w for _, w in self.shapes)
+
+    @property
+    def buckets(self) -> dict[tuple[int, int], list[int]]:
+        """Frame indices per input rectangle (h, w)."""
+        return self._buckets
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -194,19 +219,35 @@ class KittiDataset(Dataset[Sample]):
         return GroundTruth(boxes.xyxy, boxes.class_id, ignore_regions=boxes.ignore_xyxy)
 
     def letterbox_placement(self, index: int) -> Placement:
-        return letterbox_placement(self.frames[index].size, self.shape[::-1])
+        return letterbox_placement(self.frames[index].size, self.shapes[index][::-1])
 
     def read_image(self, index: int) -> np.ndarray:
+        """The frame's BGR image, decoded once and kept at the largest size a sample uses."""
+        if index in self._cache:
+            return self._cache[index]
         frame = self.frames[index]
         image = cv2.imread(str(frame.image), cv2.IMREAD_COLOR)
         if image is None:
             raise MonodistError("cannot decode image", path=frame.image)
         if (image.shape[1], image.shape[0]) != frame.size:
             raise MonodistError(f"image is not {frame.size[0]}x{frame.size[1]}", path=frame.image)
+        zoom = 1 + (self.augment.scale if self.augment else 0.0)  # random_placement's largest
+        largest = self.letterbox_placement(index).sx * zoom
+        if largest < 1:
+            size = (round(frame.size[0] * largest), round(frame.size[1] * largest))
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        self._cache[index] = image
         return image
 
+    def place_frame(self, index: int, placement: Placement, canvas: np.ndarray) -> None:
+        """Paste frame `index` onto the canvas by a placement made for its original size."""
+        image = self.read_image(index)
+        (w, h), (cw, ch) = self.frames[index].size, (image.shape[1], image.shape[0])
+        p = placement
+        place(image, Placement(p.sx * w / cw, p.sy * h / ch, p.ox, p.oy), canvas)
+
     def __getitem__(self, index: int) -> Sample:
-        height, width = self.shape
+        height, width = self.shapes[index]
         canvas = np.full((height, width, 3), PAD_VALUE, np.uint8)
         aug = self.augment
         rng = np.random.default_rng([self.seed, self.epoch, index])
@@ -218,7 +259,7 @@ class KittiDataset(Dataset[Sample]):
                 self.letterbox_placement(index) if aug is None
                 else random_placement(rng, frame.size, (width, height), aug)
             )  # fmt: skip
-            place(self.read_image(index), placement, canvas)
+            self.place_frame(index, placement, canvas)
             boxes = placement.map_boxes(frame.boxes.xyxy)
             class_id = frame.boxes.class_id
             ignore = placement.map_boxes(frame.boxes.ignore_xyxy)
@@ -228,6 +269,8 @@ class KittiDataset(Dataset[Sample]):
         # Targets cut down by the crop become ignore regions: neither targets nor background.
         ignore = np.concatenate([ignore[ignore_keep], boxes[cut]])
         boxes, class_id = boxes[keep], class_id[keep]
+        if aug is not None and self._crops and width / height > WIDE_ASPECT:
+            canvas, boxes, class_id = self._paste(rng, canvas, boxes, class_id, ignore)
         if aug is not None:
             canvas = hsv_jitter(canvas, rng, aug)
             if rng.random() < aug.fliplr:
@@ -250,15 +293,16 @@ class KittiDataset(Dataset[Sample]):
         self, index: int, rng: np.random.Generator, out: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Four frames (this one and three at random) on a 2x canvas, placed onto `out`."""
-        height, width = self.shape
-        picks = [index, *rng.integers(0, len(self.frames), 3).tolist()]
+        height, width = self.shapes[index]
+        bucket = self._buckets[self.shapes[index]]  # partners of the same shape
+        picks = [index, *(bucket[i] for i in rng.integers(0, len(bucket), 3))]
         canvas_wh, placements = mosaic_placements(
             rng, [self.frames[i].size for i in picks], (width, height)
         )
         canvas = np.full((canvas_wh[1], canvas_wh[0], 3), PAD_VALUE, np.uint8)
         boxes, class_id, ignore = [], [], []
         for i, placement in zip(picks, placements, strict=True):
-            place(self.read_image(i), placement, canvas)
+            self.place_frame(i, placement, canvas)
             boxes.append(placement.map_boxes(self.frames[i].boxes.xyxy))
             class_id.append(self.frames[i].boxes.class_id)
             ignore.append(placement.map_boxes(self.frames[i].boxes.ignore_xyxy))
@@ -272,3 +316,86 @@ class KittiDataset(Dataset[Sample]):
             np.concatenate(class_id)[keep],
             final.map_boxes(mosaic_ignore),
         )
+
+    def _paste(
+        self,
+        rng: np.random.Generator,
+        canvas: np.ndarray,
+        boxes: np.ndarray,
+        class_id: np.ndarray,
+        ignore: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Paste up to `paste_max` vehicle crops where KITTI labels put vehicles (see
+        `augment.copy_paste`); the crops' class ids are appended to the targets."""
+        assert self.paste_positions is not None and self.augment is not None
+        n = int(rng.integers(0, self.augment.paste_max + 1))
+        if n == 0:
+            return canvas, boxes, class_id
+        crops = [self._crops[i] for i in rng.integers(0, len(self._crops), n)]
+        images = [self.read_crop(c) for c in crops]
+        canvas, pasted, which = copy_paste(
+            rng, canvas, images, self.paste_positions, np.concatenate([boxes, ignore])
+        )
+        ids = np.array([crops[i][2] for i in which], np.int64)
+        return canvas, np.concatenate([boxes, pasted]), np.concatenate([class_id, ids])
+
+    def read_crop(self, crop: tuple[int, np.ndarray, int]) -> np.ndarray:
+        """The pixels of a crop-bank entry (frame index, xyxy in original pixels, class), at
+        the letterbox scale of its frame (the scale it would have on a canvas)."""
+        index, xyxy, _ = crop
+        image = self.read_image(index)
+        scale = image.shape[1] / self.frames[index].size[0]
+        x1, y1, x2, y2 = np.round(xyxy * scale).astype(int)
+        pixels = image[y1:y2, x1:x2]
+        zoom = self.letterbox_placement(index).sx / scale
+        size = (max(1, round(pixels.shape[1] * zoom)), max(1, round(pixels.shape[0] * zoom)))
+        return cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
+
+
+WIDE_ASPECT = 2.5  # width / height above which a frame has KITTI's wide shape (3.3)
+MIN_CROP_PX = 24  # crop-bank vehicles at least this tall and wide ...
+CROP_BORDER_PX = 3  # ... and this far from the image border (not cut off)
+
+
+def _crop_bank(
+    frames: Sequence[Frame], classes: tuple[str, ...]
+) -> list[tuple[int, np.ndarray, int]]:
+    """Every whole vehicle target of the frames: (frame index, xyxy, class id)."""
+    vehicle_ids = {i for i, name in enumerate(classes) if name in ("Car", "Van", "Truck")}
+    bank = []
+    for index, frame in enumerate(frames):
+        w, h = frame.size
+        for xyxy, cls in zip(frame.boxes.xyxy, frame.boxes.class_id, strict=True):
+            x1, y1, x2, y2 = xyxy
+            whole = min(x1, y1, w - x2, h - y2) >= CROP_BORDER_PX
+            if int(cls) in vehicle_ids and whole and min(x2 - x1, y2 - y1) >= MIN_CROP_PX:
+                bank.append((index, xyxy.copy(), int(cls)))
+    return bank
+
+
+class BucketBatchSampler(Sampler[list[int]]):
+    """Batches of frames of one input rectangle; order seeded by (seed, epoch), so the same
+    run draws the same batches (what `--resume` needs)."""
+
+    def __init__(
+        self, dataset: KittiDataset, batch_size: int, shuffle: bool = True, seed: int = 0
+    ) -> None:
+        self.buckets = list(dataset.buckets.values())
+        self.batch_size, self.shuffle, self.seed, self.epoch = batch_size, shuffle, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __iter__(self) -> Iterator[list[int]]:
+        rng = np.random.default_rng([self.seed, self.epoch])
+        batches = []
+        for indices in self.buckets:
+            order = rng.permutation(indices).tolist() if self.shuffle else list(indices)
+            size = self.batch_size
+            batches += [order[i : i + size] for i in range(0, len(order), size)]
+        if self.shuffle:
+            batches = [batches[i] for i in rng.permutation(len(batches))]
+        return iter(batches)
+
+    def __len__(self) -> int:
+        return sum(math.ceil(len(b) / self.batch_size) for b in self.buckets)

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from monodist import __version__
-from monodist.ap import GroundTruth, evaluate_ap
+from monodist.ap import GroundTruth, box_iou, evaluate_ap
 from monodist.camera import Intrinsics, load_calib
 from monodist.detections import Detections
 from monodist.errors import MonodistError
@@ -331,6 +331,55 @@ def label_frame(
     return labels, per_teacher, fused, seconds
 
 
+def temporal_consistency(
+    frames: Sequence[FrameLabels], iou: float = 0.3, bridge_iou: float = 0.5, window: int = 2
+) -> list[FrameLabels]:
+    """Labels of consecutive frames of one clip, checked against their neighbours.
+
+    - a label that no box (label or DontCare) of the `window` frames before or after overlaps
+      by `iou` is a one-frame blip (two frames each side, so one missed frame next to a true
+      object does not make it a blip): it becomes DontCare (neither taught as an object nor
+      as background, since a teacher miss in all neighbours is as likely as a false box);
+    - a gap is bridged: where the frames before and after both have a label of one type that
+      overlap by `bridge_iou` and this frame has no box over their mean, the mean is added as a
+      label (a one-frame teacher miss of an object seen on both sides);
+    - the first and last frames have neighbours on one side; one frame is returned as is.
+    Boxes are (N, 4) frame pixels, so this is for frames of one camera at one size.
+    """
+    if len(frames) < 2:
+        return list(frames)
+    out = []
+    for t, current in enumerate(frames):
+        near = [frames[k] for k in range(t - window, t + window + 1)
+                if 0 <= k < len(frames) and k != t]  # fmt: skip
+        types, xyxy = list(current.types), current.xyxy.copy()
+        score, n_teachers = current.score.copy(), current.n_teachers.copy()
+        others = np.concatenate([f.xyxy for f in near]).reshape(-1, 4)
+        for i, kind in enumerate(current.types):
+            seen = len(others) and box_iou(xyxy[i : i + 1], others).max() >= iou
+            if kind != DONTCARE and not seen:
+                types[i] = DONTCARE
+        if t > 0 and t + 1 < len(frames):
+            before, after = frames[t - 1], frames[t + 1]
+            pairs = box_iou(before.xyxy, after.xyxy) if len(before) and len(after) else []
+            added = []
+            for i, j in zip(*np.nonzero(np.asarray(pairs) >= bridge_iou), strict=True):
+                if before.types[i] == DONTCARE or before.types[i] != after.types[j]:
+                    continue
+                mean = (before.xyxy[i] + after.xyxy[j]) / 2
+                if len(xyxy) and box_iou(mean[None], xyxy).max() >= iou:
+                    continue
+                added.append((mean, before.types[i], min(before.score[i], after.score[j]),
+                              min(before.n_teachers[i], after.n_teachers[j])))  # fmt: skip
+            if added:
+                xyxy = np.concatenate([xyxy, np.array([a[0] for a in added], np.float32)])
+                types += [a[1] for a in added]
+                score = np.concatenate([score, np.array([a[2] for a in added], np.float32)])
+                n_teachers = np.concatenate([n_teachers, np.array([a[3] for a in added])])
+        out.append(FrameLabels(xyxy.astype(np.float32), tuple(types), score, n_teachers))
+    return out
+
+
 # --- calibration --------------------------------------------------------------------------------
 
 
@@ -407,10 +456,14 @@ def iter_frames(
     stills: Sequence[Path],
     video_stride: int,
     still_intrinsics: Sequence[tuple[str, Path]] = (),
+    frames_per_clip: int | None = None,
 ) -> Iterator[SourceFrame]:
     """Every input frame in a fixed order: KITTI folders, videos (every `video_stride`-th), stills.
 
-    A video's intrinsics come from `<stem>.intrinsics.json` beside it when present; a still's from
+    With `frames_per_clip`, a clip's stride grows to keep about that many of its frames
+    (a 1,000-frame clip at 30 fps and a 40-frame one then weigh alike: neighbouring frames are
+    near-copies, so a long clip's extra frames add little). A video's intrinsics come from
+    `<stem>.intrinsics.json` beside it when present; a still's from
     the first matching (glob on the file name, calib file) pair; else a nominal camera.
     """
     for root in map(Path, kitti_dirs):
@@ -428,13 +481,16 @@ def iter_frames(
         capture = cv2.VideoCapture(str(video))
         if not capture.isOpened():
             raise MonodistError("cannot open video", path=video)
+        stride = clip_stride(
+            int(capture.get(cv2.CAP_PROP_FRAME_COUNT)), video_stride, frames_per_clip
+        )
         try:
             number = 0
             while True:
                 ok, image = capture.read()
                 if not ok:
                     break
-                if number % video_stride == 0:
+                if number % stride == 0:
                     h, w = image.shape[:2]
                     default = video.with_suffix(".intrinsics.json")
                     intr, kind = _camera(video.name, w, h, (), default)
@@ -449,6 +505,14 @@ def iter_frames(
         h, w = image.shape[:2]
         intr, kind = _camera(path.name, w, h, still_intrinsics, None)
         yield SourceFrame("still", path, path.name, image, path, intr, kind)
+
+
+def clip_stride(n_frames: int, video_stride: int, frames_per_clip: int | None) -> int:
+    """The stride that keeps about `frames_per_clip` of a clip's frames, never below
+    `video_stride` (a clip of unknown length, n_frames <= 0, keeps `video_stride`)."""
+    if frames_per_clip is None or n_frames <= 0:
+        return video_stride
+    return max(video_stride, round(n_frames / frames_per_clip))
 
 
 def _read_image(path: Path) -> np.ndarray:
@@ -545,6 +609,7 @@ class Manifest:
     tiling: dict[str, object]
     labels: dict[str, object]
     video_stride: int
+    frames_per_clip: int | None
     evaluation: dict[str, dict[str, float]]
     seconds: float
     versions: dict[str, str]
@@ -577,12 +642,14 @@ def build_pseudo_dataset(
     stills: Sequence[Path],
     teachers_dir: Path,
     video_stride: int = 2,
+    frames_per_clip: int | None = None,
     teacher_names: Sequence[str] | None = None,
     still_intrinsics: Sequence[tuple[str, Path]] = (),
     tiling: TilingConfig | None = None,
     config: LabelConfig | None = None,
     overwrite: bool = False,
     progress: bool = False,
+    threads: int = 2,
 ) -> Manifest:
     """Label every input frame and write the KITTI-layout dataset to `out`; returns its manifest.
 
@@ -592,10 +659,12 @@ def build_pseudo_dataset(
     """
     if video_stride < 1:
         raise MonodistError(f"video stride must be >= 1, got {video_stride}")
+    if frames_per_clip is not None and frames_per_clip < 1:
+        raise MonodistError(f"frames per clip must be >= 1, got {frames_per_clip}")
     out = Path(out)
     tiling = tiling or TilingConfig()
     config = config or LabelConfig()
-    teachers = load_teachers(Path(teachers_dir), teacher_names)
+    teachers = load_teachers(Path(teachers_dir), teacher_names, threads=threads)
     if config.min_teachers > len(teachers):
         raise MonodistError(
             f"labels need {config.min_teachers} agreeing teachers but only {len(teachers)} "
@@ -610,7 +679,9 @@ def build_pseudo_dataset(
     by_kind: Counter[str] = Counter()
     used: Counter[Path] = Counter()
     rows: list[dict[str, object]] = []
-    frames = iter_frames(kitti_dirs, videos, stills, video_stride, still_intrinsics)
+    frames = iter_frames(
+        kitti_dirs, videos, stills, video_stride, still_intrinsics, frames_per_clip
+    )
     if progress:
         from tqdm import tqdm
 
@@ -697,6 +768,7 @@ def build_pseudo_dataset(
         tiling=asdict(tiling),
         labels=asdict(config),
         video_stride=video_stride,
+        frames_per_clip=frames_per_clip,
         evaluation=evaluation.summary() if evaluation.truth_all else {},
         seconds=round(time.perf_counter() - started, 1),
         versions={
@@ -764,6 +836,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="use only this teacher (repeatable); default: all found",
     )
     parser.add_argument("--video-stride", type=int, default=2, help="keep every N-th video frame")
+    parser.add_argument(
+        "--frames-per-clip", type=int, default=None,
+        help="raise a clip's stride to keep about N of its frames",
+    )  # fmt: skip
     parser.add_argument("--high", type=float, default=LabelConfig.high)
     parser.add_argument("--low", type=float, default=LabelConfig.low)
     parser.add_argument("--min-teachers", type=int, default=LabelConfig.min_teachers)
@@ -779,6 +855,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             stills=args.stills,
             teachers_dir=args.teachers,
             video_stride=args.video_stride,
+            frames_per_clip=args.frames_per_clip,
             teacher_names=args.teacher,
             still_intrinsics=args.still_intrinsics,
             config=config,

@@ -420,7 +420,11 @@ def coco_group(class_id: np.ndarray) -> np.ndarray:
 
 
 def load_teachers(
-    teachers_dir: Path, names: Sequence[str] | None = None, *, check_sha256: bool = True
+    teachers_dir: Path,
+    names: Sequence[str] | None = None,
+    *,
+    check_sha256: bool = True,
+    threads: int = 2,
 ) -> list[Teacher]:
     """The named teachers (default: every one whose file is in `teachers_dir`), sha256-checked."""
     teachers_dir = Path(teachers_dir)
@@ -435,7 +439,7 @@ def load_teachers(
             continue
         if check_sha256 and path.is_file() and sha256_of(path) != spec.sha256:
             raise MonodistError(f"sha256 differs from {spec.sha256[:12]}...", path=path)
-        teachers.append(Teacher(spec, path))
+        teachers.append(Teacher(spec, path, threads=threads))
     if not teachers:
         raise MonodistError("no teacher models found", path=teachers_dir)
     return teachers

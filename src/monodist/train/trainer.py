@@ -1,11 +1,14 @@
 """The training loop of `monodist train`, readable top to bottom.
 
-`train(config)` splits the KITTI frames 7:3 (the paper's random split, fixed seed), builds the
-model, and runs SGD (momentum 0.937, Nesterov; weight decay on conv weights only) with a linear
-warm-up and a cosine learning-rate schedule, keeping an EMA of the weights (what gets saved,
-validated and exported). Each epoch it measures mAP@0.5 on the held-out frames and writes
-`last.pt`, `best.pt` (best mAP), `results.csv` and `train.log` into the output folder, next to
-the split lists `train.txt` and `val.txt`.
+`train(config)` splits the KITTI frames 7:3 (the paper's random split, fixed seed) or, with
+`val_data`, trains on every frame of `data` and validates on another folder (the default
+detector's by-drive split: frames of the same raw drive are near-copies, so a random split of
+them measures memory, not generalisation). It builds the model, and runs SGD (momentum 0.937,
+Nesterov; weight decay on conv weights only) with a linear warm-up and a cosine learning-rate
+schedule, keeping an EMA of the weights (what gets saved, validated and exported). Each epoch it
+measures AP on the held-out frames and writes `last.pt`, `best.pt` (best fitness: the mean of
+vehicle AP50 and AP70, see `fitness_of`), `results.csv` and `train.log` into the output folder,
+next to the split lists `train.txt` and `val.txt`.
 
 Speed choices, measured on the 2-core AVX-512/AMX CPU this was written on (cbam-yolov7-tiny,
 one SGD step of batch 8 at 640x224, 1 thread, configurations interleaved, best of 5): float32
@@ -35,7 +38,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from monodist import kitti
-from monodist.ap import APResult, box_iou, evaluate_ap
+from monodist.ap import GroundTruth, box_iou, evaluate_ap
 from monodist.detections import Detections
 from monodist.errors import MonodistError
 from monodist.train.augment import AugmentConfig, Placement
@@ -46,7 +49,14 @@ from monodist.train.checkpoint import (
     load_state_dict,
     save_checkpoint,
 )
-from monodist.train.data import KittiDataset, collate, read_split, split_frames, write_split
+from monodist.train.data import (
+    BucketBatchSampler,
+    KittiDataset,
+    collate,
+    read_split,
+    split_frames,
+    write_split,
+)
 from monodist.train.loss import ASSIGNERS, LossConfig, YoloLoss
 from monodist.train.model import ARCHS, ModelConfig, Yolo, build_model, decode_outputs
 
@@ -87,12 +97,14 @@ class TrainConfig:
     cls: float = 0.3
     amp: bool = True  # autocast: float16 on CUDA, bfloat16 on CPUs with native bf16
     val_every: int = 1
+    val_data: Path | None = None  # validate on this KITTI folder (all of it) instead of a split
+    paste_positions: Path | None = None  # copy-paste: text file of normalised vehicle boxes
     conf_thres: float = 0.001  # validation NMS settings (YOLO's test.py values)
     iou_thres: float = 0.6
 
 
 # Settings a resumed run may change; everything else comes from the checkpoint.
-RESUME_OVERRIDES = ("data", "out", "epochs", "device", "workers", "resume")
+RESUME_OVERRIDES = ("data", "out", "epochs", "device", "workers", "resume", "val_data")
 
 
 def train(config: TrainConfig, progress: bool = True) -> Path:
@@ -113,7 +125,10 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
 
     # Data: the split is drawn once and written next to the checkpoints; a resumed run reads it.
     frame_ids = kitti.find_object_frames(config.data)
-    if resumed is not None:
+    if config.val_data is not None:  # every frame trains; validation is another folder
+        train_ids, val_ids = frame_ids, kitti.find_object_frames(config.val_data)
+        write_split(out, train_ids, val_ids)
+    elif resumed is not None:
         train_ids, val_ids = read_split(out)
         unknown = sorted(set(train_ids + val_ids) - set(frame_ids))
         if unknown:
@@ -123,16 +138,17 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     else:
         train_ids, val_ids = split_frames(frame_ids, config.split, config.seed)
         write_split(out, train_ids, val_ids)
+    val_source = config.val_data or config.data
     log(
-        f"data {config.data}: {len(train_ids)} train / {len(val_ids)} val frames, "
-        f"classes {', '.join(names)}"
+        f"data {config.data}: {len(train_ids)} train / {len(val_ids)} val frames"
+        f"{f' (from {val_source})' if config.val_data else ''}, classes {', '.join(names)}"
     )
 
     # Model, optionally initialised from another checkpoint's matching tensors.
     torch.manual_seed(config.seed)
     model = build_model(ModelConfig(config.arch, len(names)))
     if config.init is not None and resumed is None:
-        matched, total = load_matching(model, load_state_dict(config.init))
+        matched, total = load_matching(model, load_state_dict(init_path(config.init)))
         log(f"init {config.init}: {matched}/{total} tensors matched by name and shape")
         if matched == 0:
             raise MonodistError(f"no tensor fits {config.arch}", path=config.init)
@@ -140,15 +156,20 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
 
     train_set, val_set = make_datasets(config, train_ids, val_ids, int(model.strides.max()))
 
-    generator = torch.Generator()
+    # Batches come from one input rectangle each (KITTI 640x224, 16:9 640x384, ...); workers
+    # persist so that each keeps its decoded-image cache across epochs.
+    train_sampler = BucketBatchSampler(train_set, config.batch, shuffle=True, seed=config.seed)
     loader_args = dict(
-        batch_size=config.batch,
         num_workers=config.workers,
         collate_fn=collate,
         pin_memory=device.type == "cuda",
+        persistent_workers=config.workers > 0,
     )
-    train_loader = DataLoader(train_set, shuffle=True, generator=generator, **loader_args)
-    val_loader = DataLoader(val_set, shuffle=False, **loader_args)
+    train_loader = DataLoader(train_set, batch_sampler=train_sampler, **loader_args)
+    val_loader = DataLoader(
+        val_set, batch_sampler=BucketBatchSampler(val_set, config.batch, shuffle=False),
+        **loader_args,
+    )  # fmt: skip
 
     loss_config = LossConfig(box=config.box, obj=config.obj, cls=config.cls, assign=config.assign)
     compute_loss = YoloLoss(model.anchors, model.strides, len(names), config.imgsz, loss_config)
@@ -158,21 +179,22 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
     precision = str(amp_dtype).removeprefix("torch.") + " autocast" if amp_dtype else "float32"
     fit = _anchor_fit(train_set, model)
+    shapes = ", ".join(f"{w}x{h} ({len(ids)})" for (h, w), ids in train_set.buckets.items())
     log(
-        f"input {train_set.shape[1]}x{train_set.shape[0]}, device {device}, {precision}, "
+        f"input {shapes}, device {device}, {precision}, "
         f"{fit:.1%} of training boxes fit an anchor (anchor_t 4.0)"
     )
 
     start_epoch, best_fitness, metrics = 0, -1.0, {}
     if resumed is not None:
         start_epoch, best_fitness, metrics = _restore(resumed, model, ema, optimizer, scaler)
-        log(f"resume {out / 'last.pt'}: epoch {start_epoch} done, best mAP50 {best_fitness:.4f}")
+        log(f"resume {out / 'last.pt'}: epoch {start_epoch} done, best fitness {best_fitness:.4f}")
 
     results = ResultsCsv(out / "results.csv", names)
     for epoch in range(start_epoch, config.epochs):
         started = time.perf_counter()
         train_set.set_epoch(epoch)
-        generator.manual_seed(config.seed * 100_003 + epoch)  # loader order of this epoch
+        train_sampler.set_epoch(epoch)  # batches of this epoch
         train_parts, lr = train_one_epoch(
             model, train_loader, compute_loss, optimizer, scaler, ema, config, epoch, progress,
             amp_dtype,
@@ -180,9 +202,8 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
 
         last_epoch = epoch + 1 == config.epochs
         if (epoch + 1) % config.val_every == 0 or last_epoch:
-            result = validate(ema.ema, val_loader, val_set, device, config, amp_dtype)
-            metrics = result.as_dict()
-        fitness = metrics.get("mAP50", float("nan"))
+            metrics = validate(ema.ema, val_loader, val_set, device, config, amp_dtype)
+        fitness = fitness_of(metrics)
         improved = not math.isnan(fitness) and fitness > best_fitness
         best_fitness = max(best_fitness, fitness) if improved else best_fitness
         elapsed = time.perf_counter() - started
@@ -207,7 +228,7 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         save_checkpoint(
             best, {k: v for k, v in load_checkpoint(out / "last.pt").items() if k != "train_state"}
         )
-    log(f"done: best mAP50 {best_fitness:.4f}, {best}")
+    log(f"done: best fitness {best_fitness:.4f}, {best}")
     return best
 
 
@@ -300,6 +321,19 @@ def autocast_dtype(device: torch.device) -> torch.dtype | None:
     return None
 
 
+def init_path(init: Path) -> Path:
+    """`--init default` is the shipped default detector's checkpoint (models/default.pt, fp16
+    weights and config), for fine-tuning it on one's own data; anything else is a file."""
+    if str(init) != "default":
+        return Path(init)
+    from monodist.models import shipped_model
+
+    path = shipped_model("default.pt")
+    if path is None:
+        raise MonodistError("this installation has no default checkpoint (models/default.pt)")
+    return path
+
+
 def select_device(name: str) -> torch.device:
     """ "auto" picks CUDA when there is one; asking for CUDA without one is an error, not a
     silent fallback to CPU."""
@@ -319,15 +353,31 @@ def make_datasets(
 ) -> tuple[KittiDataset, KittiDataset]:
     """Train (augmented) and val datasets on the same input rectangle."""
     augment = AugmentConfig(mosaic=1.0 if config.mosaic else 0.0) if config.augment else None
+    positions = None
+    if config.paste_positions is not None:
+        positions = read_paste_positions(config.paste_positions)
     train_set = KittiDataset(
         config.data, train_ids, config.classes, config.imgsz, augment, config.ignore_types,
-        seed=config.seed, stride=stride,
+        seed=config.seed, stride=stride, paste_positions=positions,
     )  # fmt: skip
     val_set = KittiDataset(
-        config.data, val_ids, config.classes, config.imgsz, None, config.ignore_types,
-        shape=train_set.shape, stride=stride,
+        config.val_data or config.data, val_ids, config.classes, config.imgsz, None,
+        config.ignore_types, stride=stride,
     )  # fmt: skip
     return train_set, val_set
+
+
+def read_paste_positions(path: Path) -> np.ndarray:
+    """(P, 4) vehicle boxes as fractions of their frame (x1 y1 x2 y2 a line), checked."""
+    try:
+        rows = np.loadtxt(path, dtype=np.float32, ndmin=2)
+    except (OSError, ValueError) as error:
+        raise MonodistError(f"cannot read paste positions ({error})", path=path) from None
+    ok = (rows.shape[1:] == (4,) and len(rows) > 0 and np.isfinite(rows).all()
+          and ((rows >= 0) & (rows <= 1)).all() and (rows[:, 2:] > rows[:, :2]).all())  # fmt: skip
+    if not ok:
+        raise MonodistError("paste positions must be rows of 4 fractions x1 y1 x2 y2", path=path)
+    return rows
 
 
 def _check(config: TrainConfig) -> TrainConfig:
@@ -487,8 +537,9 @@ def validate(
     device: torch.device,
     config: TrainConfig,
     amp_dtype: torch.dtype | None = None,
-) -> APResult:
-    """mAP@0.5 of the model on the dataset, boxes mapped back to original frame pixels."""
+) -> dict[str, float]:
+    """mAP@0.5 and AP per class of the model on the dataset (boxes mapped back to original
+    frame pixels), and vehicle AP50 / AP70 when the classes include vehicles."""
     model.eval()
     names = dataset.classes
     detections: list[Detections] = [Detections.empty(names)] * len(dataset)
@@ -512,7 +563,42 @@ def validate(
                 config.iou_thres,
             )
     truths = [dataset.ground_truth(i) for i in range(len(dataset))]
-    return evaluate_ap(detections, truths, names, iou_threshold=0.5)
+    metrics = evaluate_ap(detections, truths, names, iou_threshold=0.5).as_dict()
+    vehicle_ids = [i for i, name in enumerate(names) if name in VEHICLES]
+    if vehicle_ids:
+        group = [_as_group(d, t, vehicle_ids) for d, t in zip(detections, truths, strict=True)]
+        for iou in (0.5, 0.7):
+            result = evaluate_ap([d for d, _ in group], [t for _, t in group], ("vehicle",), iou)
+            metrics[f"AP{round(iou * 100)}/vehicle"] = float(result.ap[0])
+    return metrics
+
+
+VEHICLES = ("Car", "Van", "Truck")
+
+
+def fitness_of(metrics: dict[str, float]) -> float:
+    """What picks best.pt: the mean of vehicle AP50 and AP70 (finding vehicles and drawing their
+    boxes tightly, which the distance step needs), else mAP50 for a model without vehicles."""
+    if "AP50/vehicle" in metrics:
+        return (metrics["AP50/vehicle"] + metrics["AP70/vehicle"]) / 2
+    return metrics.get("mAP50", float("nan"))
+
+
+def _as_group(
+    detections: Detections, truth: GroundTruth, members: list[int]
+) -> tuple[Detections, GroundTruth]:
+    """One frame's detections and truth with the member classes merged into class 0 and the
+    other classes dropped (class-agnostic inside the group, as `monodist eval`'s vehicle AP)."""
+    keep = np.isin(detections.class_id, members)
+    merged = Detections(
+        detections.xyxy[keep], detections.score[keep], np.zeros(int(keep.sum()), np.int64),
+        ("vehicle",),
+    )  # fmt: skip
+    mine = np.isin(truth.class_id, members)
+    return merged, GroundTruth(
+        truth.xyxy[mine], np.zeros(int(mine.sum()), np.int64), truth.ignore[mine],
+        truth.ignore_regions,
+    )  # fmt: skip
 
 
 def postprocess(

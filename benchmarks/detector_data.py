@@ -1,0 +1,163 @@
+"""Build the default detector's data: a by-drive validation set and a pseudo-labelled training pool.
+
+Validation (never trained on, `monodist.train.holdout`): every labelled KITTI object frame of the
+validation drives, as `OUT/val/object`, and tracking sequence 0002 (drive 0011) as
+`OUT/val/tracking`. Training: the other labelled object frames with their real labels, plus every
+still and a stride-sampled share of every clip in `shared/`, labelled by the five-teacher
+ensemble (docs/pseudolabels.md), minus any source from a validation drive. The pool is labelled
+in two processes (stills | clips + KITTI) and merged into one KITTI folder `OUT/train` of
+symlinks with ids `s<id>` and `v<id>`; `OUT/train/sources.csv` maps each id back to its input.
+`OUT/paste_positions.txt` holds the boxes of whole vehicles of the 3,755 labels-only KITTI frames
+(not of validation drives) as frame fractions, where copy-paste puts vehicle crops.
+
+Usage: python benchmarks/detector_data.py --shared ../shared --out /work/cache/detector
+           [--frames-per-clip 30] [--teacher NAME ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import multiprocessing
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from monodist.camera import load_calib
+from monodist.kitti import IMAGE_SUFFIXES, kitti_frame_size, read_labels
+from monodist.train.holdout import (
+    VAL_DRIVES,
+    from_validation_drive,
+    read_frame_drives,
+    split_by_drive,
+)
+from monodist.train.pseudolabel import build_pseudo_dataset
+
+SUBDIRS = ("image_2", "label_2", "calib")
+
+
+def link(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if not dst.exists():
+        dst.symlink_to(src.resolve())
+
+
+def object_frames(folders: list[Path]) -> dict[str, Path]:
+    """frame id -> its object folder (ids are unique across KITTI's training set)."""
+    return {p.stem: root for root in folders for p in sorted((root / "label_2").glob("*.txt"))}
+
+
+def link_object_frames(ids: list[str], where: dict[str, Path], out: Path) -> None:
+    for frame_id in ids:
+        root = where[frame_id]
+        for sub in SUBDIRS:
+            (src,) = (root / sub).glob(f"{frame_id}.*")
+            link(src, out / sub / src.name)
+
+
+def paste_positions(labels_only: Path, drives: dict[str, str]) -> np.ndarray:
+    """Whole (untruncated, visible) vehicle boxes of KITTI labels as fractions of their frame."""
+    rows = []
+    for label in sorted((labels_only / "label_2").glob("*.txt")):
+        if drives.get(label.stem) in VAL_DRIVES or label.stem not in drives:
+            continue
+        intr = load_calib(labels_only / "calib" / label.name)
+        w, h = kitti_frame_size(intr.fx, intr.cx, intr.cy)
+        rows += [[o.bbox[0] / w, o.bbox[1] / h, o.bbox[2] / w, o.bbox[3] / h]
+                 for o in read_labels(label)
+                 if o.type in ("Car", "Van", "Truck") and o.truncated < 0.1 and o.occluded == 0]
+    return np.clip(np.array(rows, np.float32), 0, 1)
+
+
+def label_part(kwargs: dict) -> str:
+    os.environ["ORT_DISABLE_TELEMETRY"] = "1"
+    manifest = build_pseudo_dataset(**kwargs, threads=1, progress=False)
+    return f"{manifest.out}: {manifest.frames} frames, {manifest.seconds:.0f} s, {manifest.counts}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--shared", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--frames-per-clip", type=int, default=30)
+    parser.add_argument(
+        "--teacher", action="append", default=None,
+        help="use only this teacher (repeatable; default: all five)",
+    )  # fmt: skip
+    parser.add_argument("--positions-only", action="store_true", help="skip the labelling")
+    args = parser.parse_args()
+    data = args.shared / "data"
+    kitti = data / "kitti"
+
+    # 1. the split of the labelled object frames, by raw drive
+    where = object_frames([kitti / "object/training", kitti / "object/training_more"])
+    drives = read_frame_drives(kitti / "object/frame_to_drive.csv")
+    train_ids, val_ids = split_by_drive(where, drives)
+    link_object_frames(val_ids, where, args.out / "val/object")
+    link_object_frames(train_ids, where, args.out / "kitti_train")
+    tracking = kitti / "tracking/training"
+    link(tracking / "image_02/0002", args.out / "val/tracking/image_02/0002")
+    # the labels cover 233 frames, the images the first 91: keep the labels of those frames
+    have = {int(p.stem) for p in (tracking / "image_02/0002").iterdir()}
+    lines = (tracking / "label_02/0002.txt").read_text().splitlines(keepends=True)
+    (args.out / "val/tracking/label_02").mkdir(parents=True, exist_ok=True)
+    (args.out / "val/tracking/label_02/0002.txt").write_text(
+        "".join(line for line in lines if int(line.split()[0]) in have)
+    )
+    link(tracking / "calib/0002.txt", args.out / "val/tracking/calib/0002.txt")
+    val_drives = sorted({drives[i] for i in val_ids})
+    print(f"val: {len(val_ids)} object frames of {len(val_drives)} drives + sequence 0002")
+    print(f"train: {len(train_ids)} labelled object frames of "
+          f"{len({drives[i] for i in train_ids})} drives")  # fmt: skip
+
+    positions = paste_positions(kitti / "object/labels_only", drives)
+    np.savetxt(args.out / "paste_positions.txt", positions, fmt="%.5f")
+    print(f"copy-paste: {len(positions)} vehicle boxes of labels-only frames")
+    if args.positions_only:
+        return
+
+    # 2. unlabelled sources, minus those of a validation drive
+    still_dirs = [data / "unlabelled", *sorted(p for p in (data / "unlabelled_more").iterdir()
+                                               if p.is_dir())]  # fmt: skip
+    stills = [p for d in still_dirs for p in sorted(d.iterdir())
+              if p.suffix.lower() in IMAGE_SUFFIXES and not from_validation_drive(p)]  # fmt: skip
+    videos = sorted([*data.glob("video/*.mp4"), *data.glob("video/more/*.mp4")])
+    videos = [v for v in videos if not from_validation_drive(v)]
+    print(f"pool: {len(stills)} stills, {len(videos)} clips (about {args.frames_per_clip} each)")
+
+    common = dict(teachers_dir=args.shared / "teachers", teacher_names=args.teacher, overwrite=True)
+    parts = {
+        "s": dict(out=args.out / "pseudo_stills", kitti_dirs=[], videos=[], stills=stills),
+        "v": dict(
+            out=args.out / "pseudo_clips", kitti_dirs=[args.out / "kitti_train"], videos=videos,
+            stills=[], video_stride=1, frames_per_clip=args.frames_per_clip,
+        ),
+    }  # fmt: skip
+    started = time.perf_counter()
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        for line in pool.map(label_part, [common | kw for kw in parts.values()]):
+            print(line)
+    print(f"labelled in {time.perf_counter() - started:.0f} s")
+
+    # 3. one training folder: symlinks with a prefix per part, and where each frame came from
+    train = args.out / "train"
+    rows = []
+    for prefix, kw in parts.items():
+        with open(kw["out"] / "frames.csv", newline="") as f:
+            for row in csv.DictReader(f):
+                new_id = f"{prefix}{row['id']}"
+                for sub in SUBDIRS:
+                    (src,) = (kw["out"] / sub).glob(f"{row['id']}.*")
+                    link(src, train / sub / f"{new_id}{src.suffix}")
+                rows.append({"id": new_id, **{k: row[k] for k in ("kind", "source", "index")}})
+    with open(train / "sources.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    print(f"{train}: {len(rows)} frames")
+
+
+if __name__ == "__main__":
+    main()

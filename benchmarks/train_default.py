@@ -1,0 +1,54 @@
+"""Train the default detector: the recipe of models/README.md in one command, resumable.
+
+Trains cbam-yolov7-tiny on the pseudo-labelled pool that `benchmarks/detector_data.py` built
+(OUT/train) and picks the checkpoint by vehicle AP on the by-drive validation frames
+(OUT/val/object): mosaic, HSV, flips, scale/translate jitter and copy-paste of vehicle crops at
+KITTI's real vehicle positions (OUT/paste_positions.txt); each batch at the size `detect` runs
+its frames at (640x224 for KITTI, 640x384 for 16:9, ...). A session that stops mid-run goes on
+with `--resume`.
+
+Usage: python benchmarks/train_default.py --data /work/cache/detector --out /work/runs/default
+           [--init /work/cache/default_init.pt] [--epochs 12] [--resume]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from monodist.train.trainer import TrainConfig, train
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True, help="detector_data.py's --out")
+    parser.add_argument("--out", type=Path, required=True, help="run folder")
+    parser.add_argument("--init", type=Path, default=None, help="checkpoint to start from")
+    parser.add_argument("--epochs", type=int, default=12)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--resume", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    config = TrainConfig(
+        data=args.data / "train",
+        val_data=args.data / "val/object",
+        paste_positions=args.data / "paste_positions.txt",
+        out=args.out,
+        arch="cbam-yolov7-tiny",
+        epochs=args.epochs,
+        batch=8,
+        imgsz=640,
+        init=args.init,
+        resume=args.resume,
+        mosaic=True,
+        workers=1,
+        lr0=0.01,
+        warmup_epochs=1.0,
+    )
+    train(config, progress=False)
+
+
+if __name__ == "__main__":
+    main()

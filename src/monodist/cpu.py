@@ -1,0 +1,96 @@
+"""What the CPU can do fast, and the model precision `--precision auto` picks from it.
+
+int8 convolutions on x86 run one of two kernels. With VNNI (AVX-512 VNNI, AVX-VNNI or AMX) a
+u8 x s8 dot product accumulates in 32 bits: int8 is about twice as fast as fp32. Without it,
+`vpmaddubsw` adds pairs of u8 x s8 products in 16 bits, which saturate for large activations
+and weights (OpenVINO's "saturation issue"); the shipped int8 model has 7-bit weights
+(onnxruntime's `reduce_range`), so a pair stays below 2 * 255 * 63 < 2^15 and the result is the
+same on both kinds, but the speed-up without VNNI is small (1.2-1.3x measured on a Skylake-class
+Xeon). So `auto` takes int8 only where VNNI makes it clearly faster, fp32 elsewhere.
+
+The flags are read once per process from /proc/cpuinfo (Linux); elsewhere they are unknown and
+`auto` keeps fp32, the choice that is never less accurate.
+"""
+
+from __future__ import annotations
+
+import functools
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+# Flags that matter to model speed, in the order benchmarks print them.
+RELEVANT_FLAGS: tuple[str, ...] = (
+    "avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8",
+)  # fmt: skip
+VNNI_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
+BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
+PRECISIONS: tuple[str, ...] = ("auto", "fp32", "int8")
+
+
+@dataclass(frozen=True)
+class CpuFeatures:
+    """The CPU model name and its instruction-set flags (lower case, as Linux prints them)."""
+
+    model: str
+    flags: frozenset[str]
+
+    @classmethod
+    def from_cpuinfo(cls, text: str) -> CpuFeatures:
+        """Parse /proc/cpuinfo: the first processor's `model name` and `flags` lines."""
+        model, flags = "", frozenset[str]()
+        for line in text.splitlines():
+            key, sep, value = line.partition(":")
+            key = key.strip().lower()
+            if not sep:
+                continue
+            if key == "model name" and not model:
+                model = value.strip()
+            elif key == "flags" and not flags:
+                flags = frozenset(value.split())
+        return cls(model or platform.processor() or "unknown CPU", flags)
+
+    @property
+    def vnni(self) -> bool:
+        return bool(self.flags & VNNI_FLAGS)
+
+    @property
+    def bf16(self) -> bool:
+        return bool(self.flags & BF16_FLAGS)
+
+    def describe(self) -> str:
+        """e.g. 'AMD EPYC 9R14 (avx2 avx512f avx512_vnni avx512_bf16)': what a figure ran on."""
+        present = [f for f in RELEVANT_FLAGS if f in self.flags]
+        return f"{self.model} ({' '.join(present) or 'no AVX2/AVX-512 flags read'})"
+
+
+@functools.cache
+def cpu_features() -> CpuFeatures:
+    """This machine's CPU, read once (empty flags where /proc/cpuinfo does not exist)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        text = ""
+    return CpuFeatures.from_cpuinfo(text)
+
+
+@dataclass(frozen=True)
+class PrecisionChoice:
+    """The precision a run uses and why, as printed in the summary: 'int8 (VNNI)'."""
+
+    precision: str  # "fp32" or "int8"
+    reason: str
+
+    def label(self) -> str:
+        return f"{self.precision} ({self.reason})"
+
+
+def choose_precision(requested: str, cpu: CpuFeatures) -> PrecisionChoice:
+    """`auto`: int8 where the CPU has VNNI, else fp32; `fp32` / `int8`: as asked."""
+    if requested not in PRECISIONS:
+        raise ValueError(f"precision {requested!r} is not one of {', '.join(PRECISIONS)}")
+    if requested != "auto":
+        return PrecisionChoice(requested, "asked for")
+    if cpu.vnni:
+        return PrecisionChoice("int8", "VNNI")
+    return PrecisionChoice("fp32", "no VNNI")

@@ -1,0 +1,83 @@
+"""CPU flags and the precision `--precision auto` picks from them (sample /proc/cpuinfo texts)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from monodist.cli import app
+from monodist.cpu import CpuFeatures, choose_precision, cpu_features
+
+ZEN4 = """processor\t: 0
+vendor_id\t: AuthenticAMD
+model name\t: AMD EPYC 9R14 96-Core Processor
+flags\t\t: fpu sse2 avx avx2 avx512f avx512bw avx512vl avx512_vnni avx512_bf16
+processor\t: 1
+model name\t: AMD EPYC 9R14 96-Core Processor
+flags\t\t: fpu sse2 avx avx2 avx512f avx512bw avx512vl avx512_vnni avx512_bf16
+"""
+SKYLAKE = """processor\t: 0
+model name\t: Intel(R) Xeon(R) Processor @ 2.00GHz
+flags\t\t: fpu sse2 avx avx2 avx512f avx512dq avx512cd avx512bw avx512vl
+"""
+SAPPHIRE_RAPIDS = """model name\t: Intel(R) Xeon(R) Platinum 8488C
+flags\t\t: avx2 avx512f avx512_vnni avx512_bf16 amx_bf16 amx_tile amx_int8
+"""
+ALDER_LAKE = """model name\t: 12th Gen Intel(R) Core(TM) i7-1260P
+flags\t\t: avx2 avx_vnni
+"""
+EXAMPLES = Path(__file__).parents[1] / "examples" / "kitti"
+
+
+@pytest.mark.parametrize(
+    ("text", "vnni", "bf16", "auto"),
+    [
+        (ZEN4, True, True, "int8 (VNNI)"),
+        (SKYLAKE, False, False, "fp32 (no VNNI)"),
+        (SAPPHIRE_RAPIDS, True, True, "int8 (VNNI)"),
+        (ALDER_LAKE, True, False, "int8 (VNNI)"),
+        ("", False, False, "fp32 (no VNNI)"),  # no /proc/cpuinfo: the never-less-accurate path
+    ],
+)
+def test_flags_and_the_auto_rule(text: str, vnni: bool, bf16: bool, auto: str) -> None:
+    cpu = CpuFeatures.from_cpuinfo(text)
+    assert (cpu.vnni, cpu.bf16) == (vnni, bf16)
+    assert choose_precision("auto", cpu).label() == auto
+    assert choose_precision("fp32", cpu).label() == "fp32 (asked for)"
+    assert choose_precision("int8", cpu).precision == "int8"
+
+
+def test_describe_names_the_model_and_the_relevant_flags() -> None:
+    cpu = CpuFeatures.from_cpuinfo(ZEN4)
+    assert cpu.model == "AMD EPYC 9R14 96-Core Processor"
+    assert cpu.describe().endswith("(avx2 avx512f avx512_vnni avx512_bf16)")
+    assert "avx512_vnni" not in CpuFeatures.from_cpuinfo(SKYLAKE).describe()
+    with pytest.raises(ValueError):
+        choose_precision("fp16", cpu)
+
+
+def test_detect_reports_the_precision_it_ran(tmp_path: Path) -> None:
+    image = EXAMPLES / "image_2" / "000008.png"
+    args = [str(image), "--calib", str(EXAMPLES / "calib" / "000008.txt"), "--no-frames"]
+    out = ["--out", str(tmp_path)]
+    result = CliRunner().invoke(app, ["detect", *args, *out, "--precision", "int8"])
+    assert result.exit_code == 0, result.output
+    assert "model default-int8.onnx, int8 (asked for)" in result.output
+    auto = CliRunner().invoke(app, ["detect", *args, "--out", str(tmp_path / "auto")])
+    expected = choose_precision("auto", cpu_features())
+    assert f"{expected.label()}" in auto.output
+    with (tmp_path / "detections.csv").open(newline="") as f:
+        assert any(r["class"] == "Car" for r in csv.DictReader(f))
+
+
+def test_precision_with_an_explicit_model_is_refused(tmp_path: Path) -> None:
+    model = Path(__file__).parents[1] / "models" / "default.onnx"
+    result = CliRunner().invoke(
+        app, ["detect", str(EXAMPLES / "image_2"), "--calib", str(EXAMPLES / "calib"),
+              "--model", str(model), "--precision", "fp32", "--out", str(tmp_path)],
+    )  # fmt: skip
+    assert result.exit_code == 2
+    assert "--precision picks a shipped model" in result.output

@@ -1,0 +1,160 @@
+"""The default detector's recipe: the by-drive split, clip sampling, copy-paste and buckets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from monodist.errors import MonodistError
+from monodist.train.augment import AugmentConfig, copy_paste
+from monodist.train.data import BucketBatchSampler, KittiDataset
+from monodist.train.holdout import VAL_DRIVES, from_validation_drive, split_by_drive
+from monodist.train.pseudolabel import DONTCARE, FrameLabels, clip_stride, temporal_consistency
+from monodist.train.trainer import _as_group, read_paste_positions
+
+FIXTURE = Path(__file__).parent / "data" / "kitti_train"
+
+
+def test_split_by_drive_keeps_whole_drives_out() -> None:
+    drives = {"a": "2011_09_26_drive_0011_sync", "b": "2011_09_28_drive_0002_sync"}
+    drives |= {"c": "2011_09_26_drive_0011_sync", "d": "2011_09_26_drive_0052_sync"}
+    train, val = split_by_drive(["d", "c", "b", "a"], drives)
+    assert train == ["b"] and val == ["a", "c", "d"]
+    assert {drives[i] for i in val} <= VAL_DRIVES
+    with pytest.raises(MonodistError, match="no drive"):
+        split_by_drive(["e"], drives)
+
+
+def test_sources_of_validation_drives_are_recognised() -> None:
+    assert from_validation_drive("shared/data/kitti/tracking/training/image_02/0002")
+    assert from_validation_drive("shared/data/unlabelled_more/kitti_raw_udacitySFND/0001.jpg")
+    assert not from_validation_drive("shared/data/unlabelled_more/kitti_road_dvu4/um_01.jpg")
+    assert not from_validation_drive("shared/data/video/more/kitti06_residential_gray.mp4")
+
+
+def test_clip_stride_keeps_about_n_frames() -> None:
+    assert clip_stride(1010, 1, 30) == 34  # 30 of a 1,010-frame clip
+    assert clip_stride(40, 2, 30) == 2  # never below the base stride
+    assert clip_stride(0, 3, 30) == 3  # unknown length: the base stride
+    assert clip_stride(500, 2, None) == 2
+
+
+def test_copy_paste_lands_on_real_positions_and_covers_nothing() -> None:
+    rng = np.random.default_rng(0)
+    canvas = np.zeros((224, 640, 3), np.uint8)
+    crop = np.full((40, 60, 3), 200, np.uint8)
+    positions = np.array([[0.40, 0.45, 0.50, 0.70], [0.05, 0.40, 0.15, 0.60]], np.float32)
+    occupied = np.array([[256.0, 100.0, 320.0, 157.0]], np.float32)  # over the first position
+    out, boxes, which = copy_paste(rng, canvas, [crop, crop], positions, occupied)
+    assert len(boxes) >= 1 and which == list(range(len(boxes)))
+    scale = np.array([640, 224, 640, 224])
+    for box in boxes:
+        # stands on the bottom edge of a real position, at its height, with the crop's aspect
+        bottoms = positions[:, 3] * 224
+        assert np.isclose(bottoms, box[3], atol=1).any()
+        h, w = box[3] - box[1], box[2] - box[0]
+        assert abs(w / h - 60 / 40) < 0.1
+        x1, y1, x2, y2 = box.astype(int)
+        assert (out[y1:y2, x1:x2] == 200).all()
+        # never over the occupied box
+        ix = min(box[2], occupied[0, 2]) - max(box[0], occupied[0, 0])
+        iy = min(box[3], occupied[0, 3]) - max(box[1], occupied[0, 1])
+        assert ix <= 0 or iy <= 0 or ix * iy <= 0.1 * h * w
+    assert (boxes / scale <= 1).all()
+    assert canvas.max() == 0  # the input canvas is not modified
+
+
+def test_copy_paste_refuses_when_everything_is_taken() -> None:
+    rng = np.random.default_rng(1)
+    canvas = np.zeros((224, 640, 3), np.uint8)
+    positions = np.array([[0.40, 0.45, 0.50, 0.70]], np.float32)
+    occupied = np.array([[0.0, 0.0, 640.0, 224.0]], np.float32)
+    crop = np.ones((10, 10, 3), np.uint8)
+    out, boxes, which = copy_paste(rng, canvas, [crop], positions, occupied)
+    assert len(boxes) == 0 and which == [] and out is canvas
+
+
+def test_dataset_pastes_targets_on_wide_frames(tmp_path: Path) -> None:
+    positions = np.array([[0.40, 0.50, 0.48, 0.75], [0.60, 0.50, 0.66, 0.70]], np.float32)
+    plain = KittiDataset(FIXTURE, ["000001", "000008"], augment=AugmentConfig(paste_max=0))
+    pasted = KittiDataset(
+        FIXTURE, ["000001", "000008"], augment=AugmentConfig(paste_max=3),
+        paste_positions=positions,
+    )  # fmt: skip
+    assert pasted._crops, "the fixture's cars make a crop bank"
+    added = 0
+    for epoch in range(6):
+        plain.set_epoch(epoch)
+        pasted.set_epoch(epoch)
+        for i in range(2):
+            added += len(pasted[i].targets) - len(plain[i].targets)
+    assert added > 0
+
+
+def test_bucket_sampler_batches_one_shape_and_is_seeded() -> None:
+    dataset = KittiDataset(FIXTURE, ["000001", "000008"], imgsz=256)
+    dataset.shapes[1] = (160, 256)  # pretend the second frame has another aspect
+    dataset._buckets = {(96, 256): [0], (160, 256): [1]}
+    sampler = BucketBatchSampler(dataset, batch_size=2, seed=3)
+    batches = list(sampler)
+    assert sorted(map(tuple, batches)) == [(0,), (1,)] and len(sampler) == 2
+    sampler.set_epoch(1)
+    assert list(BucketBatchSampler(dataset, 2, seed=3)) == batches
+    assert dataset[1].image.shape == (3, 160, 256)
+
+
+def test_paste_positions_file_is_checked(tmp_path: Path) -> None:
+    good = tmp_path / "good.txt"
+    good.write_text("0.1 0.4 0.2 0.6\n0.5 0.5 0.6 0.7\n")
+    assert read_paste_positions(good).shape == (2, 4)
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0.1 0.4 1.2 0.6\n")
+    with pytest.raises(MonodistError, match="fractions"):
+        read_paste_positions(bad)
+
+
+def test_vehicle_group_merges_car_van_truck() -> None:
+    from monodist.ap import GroundTruth
+    from monodist.detections import Detections
+
+    names = ("Car", "Van", "Truck", "Pedestrian")
+    det = Detections(np.array([[0, 0, 10, 10], [20, 0, 30, 10], [40, 0, 50, 10]], np.float32),
+                     np.array([0.9, 0.8, 0.7], np.float32), np.array([1, 2, 3]), names)  # fmt: skip
+    truth = GroundTruth(np.array([[0, 0, 10, 10], [40, 0, 50, 10]]), np.array([0, 3]))
+    merged, group_truth = _as_group(det, truth, [0, 1, 2])
+    assert merged.class_id.tolist() == [0, 0] and len(group_truth.xyxy) == 1
+
+
+def _labels(boxes: list[list[float]], types: list[str]) -> FrameLabels:
+    n = len(boxes)
+    return FrameLabels(
+        np.array(boxes, np.float32).reshape(-1, 4), tuple(types),
+        np.full(n, 0.6, np.float32), np.full(n, 3, np.int64),
+    )  # fmt: skip
+
+
+def test_temporal_consistency_demotes_blips_and_bridges_gaps() -> None:
+    car = [100.0, 100.0, 150.0, 140.0]
+    moved = [104.0, 100.0, 154.0, 140.0]
+    blip = [400.0, 50.0, 440.0, 80.0]
+    frames = [
+        _labels([car], ["Car"]),
+        _labels([blip], ["Car"]),  # the car missed, a box nowhere else
+        _labels([moved], ["Car"]),
+    ]
+    out = temporal_consistency(frames)
+    assert out[0].types == ("Car",) and out[2].types == ("Car",)  # seen in a neighbour: kept
+    middle = out[1]
+    assert middle.types[0] == DONTCARE  # the blip: ignored, not taught
+    assert middle.types[1] == "Car"  # the gap: bridged with the mean box
+    assert np.allclose(middle.xyxy[1], [102, 100, 152, 140])
+    assert temporal_consistency(frames[:1]) == frames[:1]
+
+
+def test_temporal_consistency_keeps_dontcare_and_does_not_bridge_it() -> None:
+    box = [10.0, 10.0, 40.0, 40.0]
+    frames = [_labels([box], [DONTCARE]), _labels([], []), _labels([box], [DONTCARE])]
+    out = temporal_consistency(frames)
+    assert out[0].types == (DONTCARE,) and len(out[1]) == 0
