@@ -5,13 +5,14 @@ validation drives, as `OUT/val/object`, and tracking sequence 0002 (drive 0011) 
 `OUT/val/tracking`. Training: the other labelled object frames with their real labels, plus every
 still and a stride-sampled share of every clip in `shared/`, labelled by the five-teacher
 ensemble (docs/pseudolabels.md), minus any source from a validation drive. The pool is labelled
-in two processes (stills | clips + KITTI) and merged into one KITTI folder `OUT/train` of
-symlinks with ids `s<id>` and `v<id>`; `OUT/train/sources.csv` maps each id back to its input.
+in two processes (stills | clips + KITTI) into OUT/pseudo_stills and OUT/pseudo_clips, then
+viewed as one KITTI folder `OUT/train` of symlinks (`write_training_view`).
 `OUT/paste_positions.txt` holds the boxes of whole vehicles of the 3,755 labels-only KITTI frames
 (not of validation drives) as frame fractions, where copy-paste puts vehicle crops.
 
 Usage: python benchmarks/detector_data.py --shared ../shared --out /work/cache/detector
-           [--frames-per-clip 30] [--teacher NAME ...]
+           [--frames-per-clip 30] [--teacher NAME ...] [--repeat-wide 3] [--thin camvid=2]
+           [--skip-labelling]
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import argparse
 import csv
 import multiprocessing
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -27,6 +29,7 @@ import numpy as np
 
 from monodist.camera import load_calib
 from monodist.kitti import IMAGE_SUFFIXES, kitti_frame_size, read_labels
+from monodist.train.data import WIDE_ASPECT
 from monodist.train.holdout import (
     VAL_DRIVES,
     from_validation_drive,
@@ -86,7 +89,12 @@ def main() -> None:
         "--teacher", action="append", default=None,
         help="use only this teacher (repeatable; default: all five)",
     )  # fmt: skip
-    parser.add_argument("--positions-only", action="store_true", help="skip the labelling")
+    parser.add_argument("--skip-labelling", action="store_true", help="reuse OUT/pseudo_*")
+    parser.add_argument("--repeat-wide", type=int, default=3, help="copies of KITTI-shaped frames")
+    parser.add_argument(
+        "--thin", action="append", default=["camvid=2"], metavar="NAME=N",
+        help="keep every N-th frame of sources whose path contains NAME",
+    )  # fmt: skip
     args = parser.parse_args()
     data = args.shared / "data"
     kitti = data / "kitti"
@@ -115,10 +123,16 @@ def main() -> None:
     positions = paste_positions(kitti / "object/labels_only", drives)
     np.savetxt(args.out / "paste_positions.txt", positions, fmt="%.5f")
     print(f"copy-paste: {len(positions)} vehicle boxes of labels-only frames")
-    if args.positions_only:
-        return
+    parts = {"s": args.out / "pseudo_stills", "v": args.out / "pseudo_clips"}
+    if not args.skip_labelling:
+        label_pool(args, parts)
+    write_training_view(args, parts)
 
-    # 2. unlabelled sources, minus those of a validation drive
+
+def label_pool(args: argparse.Namespace, parts: dict[str, Path]) -> None:
+    """Pseudo-label every still and a share of every clip, in two processes."""
+    data = args.shared / "data"
+    # unlabelled sources, minus those of a validation drive, minus those of a validation drive
     still_dirs = [data / "unlabelled", *sorted(p for p in (data / "unlabelled_more").iterdir()
                                                if p.is_dir())]  # fmt: skip
     stills = [p for d in still_dirs for p in sorted(d.iterdir())
@@ -128,35 +142,50 @@ def main() -> None:
     print(f"pool: {len(stills)} stills, {len(videos)} clips (about {args.frames_per_clip} each)")
 
     common = dict(teachers_dir=args.shared / "teachers", teacher_names=args.teacher, overwrite=True)
-    parts = {
-        "s": dict(out=args.out / "pseudo_stills", kitti_dirs=[], videos=[], stills=stills),
-        "v": dict(
-            out=args.out / "pseudo_clips", kitti_dirs=[args.out / "kitti_train"], videos=videos,
-            stills=[], video_stride=1, frames_per_clip=args.frames_per_clip,
+    jobs = [
+        dict(out=parts["s"], kitti_dirs=[], videos=[], stills=stills),
+        dict(
+            out=parts["v"], kitti_dirs=[args.out / "kitti_train"], videos=videos, stills=[],
+            video_stride=1, frames_per_clip=args.frames_per_clip,
         ),
-    }  # fmt: skip
+    ]  # fmt: skip
     started = time.perf_counter()
     with multiprocessing.get_context("spawn").Pool(2) as pool:
-        for line in pool.map(label_part, [common | kw for kw in parts.values()]):
+        for line in pool.map(label_part, [common | job for job in jobs]):
             print(line)
     print(f"labelled in {time.perf_counter() - started:.0f} s")
 
-    # 3. one training folder: symlinks with a prefix per part, and where each frame came from
+
+def write_training_view(args: argparse.Namespace, parts: dict[str, Path]) -> None:
+    """OUT/train: symlinks with a prefix per part (ids s<id>, v<id>), weighted towards KITTI.
+
+    KITTI's wide frames (the domain `monodist eval` measures, 16 % of the pool) appear
+    `--repeat-wide` times (ids <id>_r<k>; augmentation makes each pass differ), and sources
+    matching a `--thin NAME=N` keep every N-th frame (CamVid's 609 low-resolution stills are
+    half the pool otherwise). `OUT/train/sources.csv` maps each id back to its input.
+    """
     train = args.out / "train"
+    if train.exists():
+        shutil.rmtree(train)
+    thin = dict(rule.split("=") for rule in args.thin)
     rows = []
-    for prefix, kw in parts.items():
-        with open(kw["out"] / "frames.csv", newline="") as f:
-            for row in csv.DictReader(f):
-                new_id = f"{prefix}{row['id']}"
-                for sub in SUBDIRS:
-                    (src,) = (kw["out"] / sub).glob(f"{row['id']}.*")
-                    link(src, train / sub / f"{new_id}{src.suffix}")
-                rows.append({"id": new_id, **{k: row[k] for k in ("kind", "source", "index")}})
+    for prefix, folder in parts.items():
+        with open(folder / "frames.csv", newline="") as f:
+            for n, row in enumerate(csv.DictReader(f)):
+                if any(name in row["source"] and n % int(k) for name, k in thin.items()):
+                    continue
+                wide = int(row["width"]) / int(row["height"]) > WIDE_ASPECT
+                for copy in range(args.repeat_wide if wide else 1):
+                    new_id = f"{prefix}{row['id']}" + (f"_r{copy}" if copy else "")
+                    for sub in SUBDIRS:
+                        (src,) = (folder / sub).glob(f"{row['id']}.*")
+                        link(src, train / sub / f"{new_id}{src.suffix}")
+                    rows.append({"id": new_id, **{k: row[k] for k in ("kind", "source", "index")}})
     with open(train / "sources.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    print(f"{train}: {len(rows)} frames")
+    print(f"{train}: {len(rows)} frames ({len({r['source'] + r['index'] for r in rows})} distinct)")
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ IDF1 with their own boxes, beside the labelled boxes'. Times are per frame, on t
 
 Usage: python benchmarks/detector_val.py --data /work/cache/detector --teachers ../shared/teachers
            [--model models/default.onnx --model models/default-int8.onnx] [--no-teachers]
+           [--ensemble fastestdet --ensemble yolo-fastestv2 --ensemble nanodet-m-416 ...]
            [--tracking] [--threads 2] [--json OUT.json]
 """
 
@@ -73,9 +74,10 @@ class TeacherRuns:
     def single(self, teacher: Teacher) -> Callable[[np.ndarray], Detections]:
         return lambda image: self._run(teacher, image)
 
-    def ensemble(self, image: np.ndarray) -> Detections:
-        outputs = [self._run(t, image) for t in self.teachers]
-        weights = [self.config.weights.get(t.name, 1.0) for t in self.teachers]
+    def ensemble(self, image: np.ndarray, names: list[str] | None = None) -> Detections:
+        members = [t for t in self.teachers if names is None or t.name in names]
+        outputs = [self._run(t, image) for t in members]
+        weights = [self.config.weights.get(t.name, 1.0) for t in members]
         fused = fuse_teachers(outputs, weights, self.config.wbf_iou, self.config.truck_share)
         return Detections(fused.xyxy, fused.score, fused.kind, KIND_TYPES)
 
@@ -113,6 +115,10 @@ def main() -> None:
     parser.add_argument("--teachers", type=Path, default=None)
     parser.add_argument("--model", type=Path, action="append", default=None)
     parser.add_argument("--no-teachers", action="store_true")
+    parser.add_argument(
+        "--ensemble", action="append", default=None, metavar="TEACHER",
+        help="teachers of the ensemble row (repeatable; default all: the labeller used four)",
+    )  # fmt: skip
     parser.add_argument("--tracking", action="store_true", help="also sequence 0002, end to end")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--json", type=Path, default=None)
@@ -135,9 +141,10 @@ def main() -> None:
             result = score(val, teacher.name, runs.single(teacher))
             ms = 1000 * runs.seconds[teacher.name] / result.frames
             rows.append(row(teacher.name, result, ms))
-        result = score(val, "ensemble", runs.ensemble)
-        ms = 1000 * sum(runs.seconds.values()) / result.frames
-        rows.append(row("teacher ensemble (WBF)", result, ms))
+        names = args.ensemble or [t.name for t in runs.teachers]
+        result = score(val, "ensemble", lambda image: runs.ensemble(image, names))
+        ms = 1000 * sum(runs.seconds[n] for n in names) / result.frames
+        rows.append(row(f"ensemble (WBF) of {', '.join(names)}", result, ms))
     n_frames = len(list((val / "label_2").glob("*.txt")))
     print_table(f"{val}: {n_frames} frames of held-out drives", rows)
 

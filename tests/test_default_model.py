@@ -6,13 +6,14 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import cv2
 import numpy as np
 from typer.testing import CliRunner
 
 from monodist import kitti
 from monodist.ap import box_iou
 from monodist.cli import app
-from monodist.detector import default_model_path
+from monodist.detector import OnnxDetector, default_model_path
 
 EXAMPLES = Path(__file__).parents[1] / "examples" / "kitti"
 
@@ -39,3 +40,25 @@ def test_detect_without_model_finds_the_car_ahead(tmp_path: Path) -> None:
     assert iou.max() >= 0.5, f"no Car box overlaps the labelled one: {rows}"
     depth = float(rows[int(iou.argmax())]["depth_m"])
     assert abs(depth - car.location[2]) <= 0.2 * car.location[2]
+
+
+VAL_FRAMES = Path(__file__).parent / "data" / "kitti_val"
+
+
+def test_default_model_finds_the_cars_of_a_drive_it_never_saw() -> None:
+    """Frames of two validation drives (no training input came from them): every fully visible
+    car and van (KITTI occlusion 0) 25 px or taller is found at IoU >= 0.5 (the previous
+    default model, trained on 13 frames, missed one of these four)."""
+    detector = OnnxDetector(default_model_path(), threads=2)
+    found, total = 0, 0
+    for frame_id in ("000846", "001206"):
+        image = cv2.imread(str(VAL_FRAMES / "image_2" / f"{frame_id}.png"))
+        boxes = detector(image)
+        cars = [
+            o.bbox for o in kitti.read_labels(VAL_FRAMES / "label_2" / f"{frame_id}.txt")
+            if o.type in ("Car", "Van") and o.occluded == 0 and o.bbox[3] - o.bbox[1] >= 25
+        ]  # fmt: skip
+        iou = box_iou(np.array(cars), boxes.xyxy)
+        found += int((iou.max(axis=1) >= 0.5).sum()) if iou.size else 0
+        total += len(cars)
+    assert total == 4 and found == total, f"{found} of {total} cars found"

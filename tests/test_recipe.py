@@ -158,3 +158,25 @@ def test_temporal_consistency_keeps_dontcare_and_does_not_bridge_it() -> None:
     frames = [_labels([box], [DONTCARE]), _labels([], []), _labels([box], [DONTCARE])]
     out = temporal_consistency(frames)
     assert out[0].types == (DONTCARE,) and len(out[1]) == 0
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_train_cli_validates_on_another_folder_with_copy_paste(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from monodist.cli import app
+    from monodist.train.checkpoint import load_checkpoint
+
+    positions = tmp_path / "positions.txt"
+    positions.write_text("0.40 0.50 0.48 0.75\n0.60 0.50 0.66 0.70\n")
+    out = tmp_path / "run"
+    args = ["train", "--data", str(FIXTURE), "--val-data", str(FIXTURE), "--paste-positions",
+            str(positions), "--epochs", "1", "--batch", "2", "--imgsz", "256", "--workers", "0",
+            "--out", str(out), "-q"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert (out / "val.txt").read_text().split() == ["000001", "000008"]
+    metrics = load_checkpoint(out / "best.pt")["metrics"]
+    assert {"AP50/vehicle", "AP70/vehicle", "mAP50"} <= set(metrics)
+    bad = CliRunner().invoke(app, [*args[:5], "--paste-positions", str(tmp_path / "none.txt")])
+    assert bad.exit_code == 2

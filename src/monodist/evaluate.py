@@ -42,7 +42,7 @@ from monodist.io.sources import read_image
 if TYPE_CHECKING:
     from monodist.track.evaluation import TrackingEvaluation
 
-VEHICLES: tuple[str, ...] = ("Car", "Van", "Truck")
+VEHICLES = kitti.VEHICLES
 VEHICLE_GROUP = "vehicle"
 AP_IOUS: tuple[float, ...] = (0.5, 0.7)
 MATCH_IOU = 0.5

@@ -28,6 +28,7 @@ from monodist.errors import MonodistError
 
 DEFAULT_CLASSES: tuple[str, ...] = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
 DEFAULT_IGNORE_TYPES: tuple[str, ...] = ("DontCare", "Person_sitting", "Tram", "Misc")
+VEHICLES: tuple[str, ...] = ("Car", "Van", "Truck")  # the `vehicle` group of AP and validation
 IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
 LAYOUT = "KITTI object layout: image_2/<id>.png, label_2/<id>.txt, calib/<id>.txt"
 # KITTI clips boxes to the image (x2 <= width - 1); allow a little slack for rounding and for

@@ -361,7 +361,7 @@ def _crop_bank(
     frames: Sequence[Frame], classes: tuple[str, ...]
 ) -> list[tuple[int, np.ndarray, int]]:
     """Every whole vehicle target of the frames: (frame index, xyxy, class id)."""
-    vehicle_ids = {i for i, name in enumerate(classes) if name in ("Car", "Van", "Truck")}
+    vehicle_ids = {i for i, name in enumerate(classes) if name in kitti.VEHICLES}
     bank = []
     for index, frame in enumerate(frames):
         w, h = frame.size

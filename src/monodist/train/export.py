@@ -283,6 +283,7 @@ def quantize_int8(
     imgsz: int = 640,
     *,
     timing_runs: int = 7,
+    reduce_range: bool = True,
 ) -> Int8Report:
     """Static QDQ int8 copy of an exported model, calibrated on letterboxed images.
 
@@ -291,6 +292,8 @@ def quantize_int8(
     pairs of u8 x s8 products in 16 bits (`vpmaddubsw`), which overflow with 8-bit weights and
     made the int8 model differ from fp32 there (objectness correlation 0.51 in the export test on
     a Skylake-class Xeon); 2 * 255 * 63 fits, so the model computes the same on every x86 CPU.
+    `reduce_range=False` gives the 8-bit layout, for comparing the two
+    (benchmarks/int8_layouts.py).
     Kept float: the box decoding tail and the three 1x1 head convs (uint8
     box coordinates would be ~5 px coarse at 1248 px, and those convs are a tiny share of the
     work), and the CBAM modules (nodes under `/cbam/`): onnxruntime has no uint8 kernels for
@@ -341,7 +344,7 @@ def quantize_int8(
                 activation_type=QuantType.QUInt8,
                 weight_type=QuantType.QInt8,
                 per_channel=True,
-                reduce_range=True,  # 7-bit weights: no 16-bit saturation without VNNI
+                reduce_range=reduce_range,  # 7-bit weights: no 16-bit saturation without VNNI
                 nodes_to_exclude=keep_float,
             )
     fp32_props = onnx.load(str(fp32_path), load_external_data=False).metadata_props

@@ -45,6 +45,7 @@ from monodist.detections import Detections
 from monodist.errors import MonodistError
 from monodist.kitti import (
     IMAGE_SUFFIXES,
+    VEHICLES,
     KittiObject,
     calib_path,
     find_object_frames,
@@ -76,7 +77,6 @@ KIND_TYPES: tuple[str, ...] = ("Car", "Truck", "Pedestrian", DONTCARE, "Cyclist"
 # a two-wheeler without a rider (parked bike) is no KITTI class but looks like a Cyclist: ignore
 _COCO_KIND = {2: KIND_CAR, 5: KIND_TRUCK, 7: KIND_TRUCK, 0: KIND_PERSON}
 _COCO_KIND |= {1: KIND_TWO_WHEELER, 3: KIND_TWO_WHEELER}
-_KITTI_VEHICLES = ("Car", "Van", "Truck")
 _KITTI_IGNORE = ("DontCare", "Misc", "Tram")  # ignore regions for the vehicle AP
 
 
@@ -527,7 +527,7 @@ def _read_image(path: Path) -> np.ndarray:
 
 def vehicle_truth(objects: Sequence[KittiObject]) -> tuple[GroundTruth, GroundTruth]:
     """KITTI ground truth as one "vehicle" class: (all boxes, boxes >= 25 px; smaller ignored)."""
-    boxes = np.array([o.bbox for o in objects if o.type in _KITTI_VEHICLES], np.float32)
+    boxes = np.array([o.bbox for o in objects if o.type in VEHICLES], np.float32)
     boxes = boxes.reshape(-1, 4)
     regions = np.array([o.bbox for o in objects if o.type in _KITTI_IGNORE], np.float32)
     zeros = np.zeros(len(boxes), np.int64)

@@ -564,7 +564,7 @@ def validate(
             )
     truths = [dataset.ground_truth(i) for i in range(len(dataset))]
     metrics = evaluate_ap(detections, truths, names, iou_threshold=0.5).as_dict()
-    vehicle_ids = [i for i, name in enumerate(names) if name in VEHICLES]
+    vehicle_ids = [i for i, name in enumerate(names) if name in kitti.VEHICLES]
     if vehicle_ids:
         group = [_as_group(d, t, vehicle_ids) for d, t in zip(detections, truths, strict=True)]
         for iou in (0.5, 0.7):
@@ -572,8 +572,6 @@ def validate(
             metrics[f"AP{round(iou * 100)}/vehicle"] = float(result.ap[0])
     return metrics
 
-
-VEHICLES = ("Car", "Van", "Truck")
 
 
 def fitness_of(metrics: dict[str, float]) -> float:

@@ -1,0 +1,60 @@
+"""Ship a trained detector as the default: ONNX, its int8 copy and a fine-tunable checkpoint.
+
+Writes into models/ (replacing what is there): `default.onnx` (fp32, verified against
+PyTorch), `default-int8.onnx` (static int8, 7-bit weights, calibrated on CALIB: training-pool
+frames, never validation frames) and `default.pt` (the EMA weights in fp16 with the model and
+training config, no optimizer state: what `monodist train --init default` starts from).
+
+Usage: python benchmarks/ship_default.py --weights /work/runs/default/best.pt
+           --calib-images /work/cache/calib200 [--models models]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from monodist.train.checkpoint import read_checkpoint, save_checkpoint
+from monodist.train.export import export_from_checkpoint
+
+TRAINING_DATA = (
+    "12 labelled KITTI object frames (11 raw drives) + 1,351 frames pseudo-labelled by a "
+    "4-teacher COCO ensemble (monodist.train.pseudolabel; benchmarks/detector_data.py); "
+    "validated on 5 other KITTI drives; non-commercial (KITTI CC BY-NC-SA 3.0 and others); "
+    "see models/README.md"
+)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--weights", type=Path, required=True)
+    parser.add_argument("--calib-images", type=Path, required=True)
+    parser.add_argument("--models", type=Path, default=Path("models"))
+    args = parser.parse_args()
+    report = export_from_checkpoint(
+        args.weights, None, args.models / "default.onnx", int8=True,
+        calib_images=args.calib_images, training_data=TRAINING_DATA,
+    )  # fmt: skip
+    worst = max(p.max_rel_diff for p in report.parity)
+    print(f"{report.path}: {report.file_bytes:,} bytes, max relative difference to PyTorch "
+          f"{worst:.1e}")  # fmt: skip
+    if report.int8 is not None:
+        q = report.int8
+        print(f"{q.path}: {q.int8_ms:.1f} ms vs {q.fp32_ms:.1f} ms fp32 at {q.timing_hw}, "
+              f"{q.num_calib_images} calibration images")  # fmt: skip
+    ckpt = read_checkpoint(args.weights)
+    slim = {k: v for k, v in ckpt.items() if k != "train_state"}
+    slim["state_dict"] = {
+        k: v.half() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()
+    }
+    slim["training_data"] = TRAINING_DATA
+    save_checkpoint(args.models / "default.pt", slim)
+    size = (args.models / "default.pt").stat().st_size
+    print(f"{args.models / 'default.pt'}: {size / 1e6:.1f} MB (fp16 weights + config)")
+    torch.load(args.models / "default.pt", weights_only=True)  # loads as --init will
+
+
+if __name__ == "__main__":
+    main()
