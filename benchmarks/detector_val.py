@@ -121,10 +121,15 @@ def main() -> None:
     )  # fmt: skip
     parser.add_argument("--tracking", action="store_true", help="also sequence 0002, end to end")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--frames", default="val/object",
+        help="KITTI folder under --data to score (kitti_train: the labelled training frames, "
+        "figures to be shown only as training-frame figures)",
+    )  # fmt: skip
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     models = args.model or [default_model_path("fp32"), default_model_path("int8")]
-    val = args.data / "val/object"
+    val = args.data / args.frames
     print(f"CPU: {cpu_features().describe()}; {args.threads} threads")
 
     def score(data: Path, name: str, run: Callable[[np.ndarray], Detections]) -> EvalResult:
@@ -146,7 +151,8 @@ def main() -> None:
         ms = 1000 * sum(runs.seconds[n] for n in names) / result.frames
         rows.append(row(f"ensemble (WBF) of {', '.join(names)}", result, ms))
     n_frames = len(list((val / "label_2").glob("*.txt")))
-    print_table(f"{val}: {n_frames} frames of held-out drives", rows)
+    kind = "held-out drives" if args.frames.startswith("val") else "TRAINING frames (optimistic)"
+    print_table(f"{val}: {n_frames} frames of {kind}", rows)
 
     tracking = []
     if args.tracking:
@@ -157,10 +163,12 @@ def main() -> None:
             model = OnnxDetector(path, conf=AP_CONF, iou=AP_NMS_IOU, threads=args.threads)
             tracking.append({"boxes": path.name, **_idf1(score(seq, path.name, model))})
         print(f"\n{seq} (sequence 0002, 91 frames), tracker on each detector's boxes\n")
-        print("| boxes | Car IDF1 | Car MOTA | ID switches |")
-        print("|---|---:|---:|---:|")
+        print("| boxes | Car IDF1 | Car MOTA | ID switches | vehicle AP50 (AP70) |")
+        print("|---|---:|---:|---:|---:|")
         for t in tracking:
-            print(f"| {t['boxes']} | {t['idf1']:.3f} | {t['mota']:.3f} | {t['id_switches']} |")
+            ap = f"{t['ap50']:.3f} ({t['ap70']:.3f})" if "ap50" in t else "-"
+            print(f"| {t['boxes']} | {t['idf1']:.3f} | {t['mota']:.3f} | {t['id_switches']} "
+                  f"| {ap} |")  # fmt: skip
     if args.json is not None:
         payload = {"cpu": cpu_features().describe(), "rows": rows, "tracking": tracking}
         args.json.write_text(json.dumps(payload, indent=1) + "\n")
@@ -169,7 +177,10 @@ def main() -> None:
 def _idf1(result: EvalResult) -> dict:
     assert result.tracking is not None
     car = result.tracking.to_json()["tracking"]["Car"]
-    return {k: car[k] for k in ("idf1", "mota", "id_switches")}
+    out = {k: car[k] for k in ("idf1", "mota", "id_switches")}
+    if result.detection is not None:  # a detector's boxes: its AP on the sequence too
+        out |= {k: result.detection["vehicle"][k] for k in ("ap50", "ap70")}
+    return out
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ its frames at (640x224 for KITTI, 640x384 for 16:9, ...). A session that stops m
 with `--resume`.
 
 Usage: python benchmarks/train_default.py --data /work/cache/detector --out /work/runs/default
-           [--init /work/cache/default_init.pt] [--epochs 12] [--resume]
+           [--init /work/cache/default_init.pt] [--epochs 10] [--resume]
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, required=True, help="detector_data.py's --out")
     parser.add_argument("--out", type=Path, required=True, help="run folder")
     parser.add_argument("--init", type=Path, default=None, help="checkpoint to start from")
-    parser.add_argument("--epochs", type=int, default=12)
+    parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args()
