@@ -96,7 +96,7 @@ def test_dataset_pastes_targets_on_wide_frames(tmp_path: Path) -> None:
 def test_bucket_sampler_batches_one_shape_and_is_seeded() -> None:
     dataset = KittiDataset(FIXTURE, ["000001", "000008"], imgsz=256)
     dataset.shapes[1] = (160, 256)  # pretend the second frame has another aspect
-    dataset._buckets = {(96, 256): [0], (160, 256): [1]}
+    dataset.buckets = {(96, 256): [0], (160, 256): [1]}
     sampler = BucketBatchSampler(dataset, batch_size=2, seed=3)
     batches = list(sampler)
     assert sorted(map(tuple, batches)) == [(0,), (1,)] and len(sampler) == 2

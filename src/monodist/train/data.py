@@ -188,9 +188,9 @@ class KittiDataset(Dataset[Sample]):
         self.seed = seed
         self.epoch = 0
         self._cache: dict[int, np.ndarray] = {}
-        self._buckets: dict[tuple[int, int], list[int]] = {}
+        self.buckets: dict[tuple[int, int], list[int]] = {}  # (h, w) -> frame indices
         for i, hw in enumerate(self.shapes):
-            self._buckets.setdefault(hw, []).append(i)
+            self.buckets.setdefault(hw, []).append(i)
         # Copy-paste: vehicle crops of this dataset's own frames, pasted where KITTI labels put
         # vehicles (normalised xyxy rows), on frames of KITTI's wide shape only.
         self.paste_positions = paste_positions
@@ -200,11 +200,6 @@ class KittiDataset(Dataset[Sample]):
     def shape(self) -> tuple[int, int]:
         """The largest rectangle (h, w) of any frame."""
         return max(h for h, _ in self.shapes), max(w for _, w in self.shapes)
-
-    @property
-    def buckets(self) -> dict[tuple[int, int], list[int]]:
-        """Frame indices per input rectangle (h, w)."""
-        return self._buckets
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -294,7 +289,7 @@ class KittiDataset(Dataset[Sample]):
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Four frames (this one and three at random) on a 2x canvas, placed onto `out`."""
         height, width = self.shapes[index]
-        bucket = self._buckets[self.shapes[index]]  # partners of the same shape
+        bucket = self.buckets[self.shapes[index]]  # partners of the same shape
         picks = [index, *(bucket[i] for i in rng.integers(0, len(bucket), 3))]
         canvas_wh, placements = mosaic_placements(
             rng, [self.frames[i].size for i in picks], (width, height)

@@ -573,7 +573,6 @@ def validate(
     return metrics
 
 
-
 def fitness_of(metrics: dict[str, float]) -> float:
     """What picks best.pt: the mean of vehicle AP50 and AP70 (finding vehicles and drawing their
     boxes tightly, which the distance step needs), else mAP50 for a model without vehicles."""
