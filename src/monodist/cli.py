@@ -154,7 +154,8 @@ PrecisionOpt = Annotated[
     Precision,
     typer.Option(
         help="Precision of the shipped model: auto takes int8 where the CPU has VNNI "
-        "(about 2x faster there, same accuracy), else fp32. Not with --model."
+        "(about 2x faster there; its accuracy is in models/README.md), else fp32. "
+        "Not with --model."
     ),
 ]
 ThreadsOpt = Annotated[
