@@ -180,3 +180,18 @@ def test_train_cli_validates_on_another_folder_with_copy_paste(tmp_path: Path) -
     assert {"AP50/vehicle", "AP70/vehicle", "mAP50"} <= set(metrics)
     bad = CliRunner().invoke(app, [*args[:5], "--paste-positions", str(tmp_path / "none.txt")])
     assert bad.exit_code == 2
+
+
+def test_init_default_is_the_shipped_fine_tunable_checkpoint() -> None:
+    from monodist.train.checkpoint import load_checkpoint, load_matching, load_state_dict
+    from monodist.train.model import ModelConfig, build_model
+    from monodist.train.trainer import init_path
+
+    path = init_path(Path("default"))
+    assert path.name == "default.pt" and path.stat().st_size < 15_000_000  # fp16
+    ckpt = load_checkpoint(path)
+    assert "train_state" not in ckpt and ckpt["config"]["model"]["arch"] == "cbam-yolov7-tiny"
+    model = build_model(ModelConfig("cbam-yolov7-tiny", len(ckpt["names"])))
+    matched, total = load_matching(model, load_state_dict(path))
+    assert matched == total
+    assert init_path(Path("runs/x.pt")) == Path("runs/x.pt")
