@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,7 @@ from monodist.evaluate import AP_CONF, AP_NMS_IOU, EvalConfig, evaluate
 from monodist.io.sources import read_image
 from monodist.preprocess import letterbox
 from monodist.runtime import import_onnxruntime
-from monodist.train.export import _calibration_images, quantize_int8
+from monodist.train.export import _calibration_images, _median_ms, quantize_int8
 
 
 def bare_ms(
@@ -40,13 +39,7 @@ def bare_ms(
     sessions = [ort.InferenceSession(str(p), options, providers=["CPUExecutionProvider"])
                 for p in paths]  # fmt: skip
     x = np.random.default_rng(0).random((1, 3, *shape), np.float32)
-    times: list[list[float]] = [[] for _ in paths]
-    for _ in range(rounds + 2):
-        for session, out in zip(sessions, times, strict=True):
-            start = time.perf_counter()
-            session.run(None, {"images": x})
-            out.append(1000 * (time.perf_counter() - start))
-    return [float(np.median(t[2:])) for t in times]
+    return _median_ms(sessions, x, rounds)
 
 
 def main() -> None:

@@ -206,10 +206,10 @@ def copy_paste(
     height, width = canvas.shape[:2]
     scale = np.array([width, height, width, height], np.float32)
     taken = np.asarray(occupied, np.float32).reshape(-1, 4)
+    heights = (positions[:, 3] - positions[:, 1]) * height  # of each position, canvas pixels
     pasted, which = [], []
     for k, crop in enumerate(crops):
         ch, cw = crop.shape[:2]
-        heights = (positions[:, 3] - positions[:, 1]) * height
         fits = np.flatnonzero((heights >= zoom[0] * ch) & (heights <= zoom[1] * ch))
         if ch < 2 or cw < 2 or not len(fits):
             continue
