@@ -1,15 +1,17 @@
 """int8 layouts beside fp32 on this CPU: accuracy on the validation drives and speed.
 
-Quantises an fp32 model twice, with 8-bit weights (the earlier layout) and with 7-bit weights
-(`reduce_range`, what is shipped: no 16-bit saturation on CPUs without VNNI), both calibrated on
-the same training-pool frames, and prints for fp32 and each layout: vehicle and Car AP50 / AP70
-on the by-drive validation frames (`monodist.evaluate`), the objectness correlation with fp32
-on a validation frame, and the bare model time at 640x224 (KITTI) and 640x384 (16:9), 2
-threads, median of interleaved runs, with the CPU and its flags and what `--precision auto`
-picks on it.
+Quantises an fp32 model in several layouts, all calibrated on the same training-pool frames:
+8-bit weights with min-max ranges (the first layout), and 7-bit weights (`reduce_range`: no
+16-bit saturation on CPUs without VNNI) with min-max, percentile and entropy ranges (entropy is
+shipped). Prints for fp32 and each layout: vehicle AP50 / AP70 on the by-drive validation
+object frames and on the validation tracking sequence (`monodist.evaluate`), the objectness
+correlation with fp32 on a validation frame, and the bare model time at 640x224 (KITTI) and
+640x384 (16:9), 2 threads, median of interleaved runs, with the CPU and its flags and what
+`--precision auto` picks on it.
 
 Usage: python benchmarks/int8_layouts.py --model models/default.onnx
            --calib-images /work/cache/calib200 --val /work/cache/detector/val/object
+           [--tracking /work/cache/detector/val/tracking] [--layout 7-bit/entropy ...]
 """
 
 from __future__ import annotations
@@ -27,6 +29,14 @@ from monodist.io.sources import read_image
 from monodist.preprocess import letterbox
 from monodist.runtime import import_onnxruntime
 from monodist.train.export import _calibration_images, _median_ms, quantize_int8
+
+# name: (reduce_range, calibration)
+LAYOUTS = {
+    "8-bit/minmax": (False, "minmax"),
+    "7-bit/minmax": (True, "minmax"),
+    "7-bit/percentile": (True, "percentile"),
+    "7-bit/entropy": (True, "entropy"),
+}
 
 
 def bare_ms(
@@ -47,6 +57,10 @@ def main() -> None:
     parser.add_argument("--model", type=Path, required=True)
     parser.add_argument("--calib-images", type=Path, required=True)
     parser.add_argument("--val", type=Path, required=True)
+    parser.add_argument("--tracking", type=Path, default=None, help="a KITTI tracking folder")
+    parser.add_argument(
+        "--layout", action="append", choices=list(LAYOUTS), help="repeatable; default all"
+    )
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     cpu = cpu_features()
@@ -54,10 +68,13 @@ def main() -> None:
     calib = _calibration_images(args.calib_images)
     with tempfile.TemporaryDirectory() as tmp:
         paths = {"fp32": args.model}
-        for name, reduce in (("int8, 8-bit weights", False), ("int8, 7-bit weights", True)):
-            out = Path(tmp) / f"{'7' if reduce else '8'}bit.onnx"
-            quantize_int8(args.model, out, calib, timing_runs=1, reduce_range=reduce)
-            paths[name] = out
+        for name in args.layout or LAYOUTS:
+            reduce, calibration = LAYOUTS[name]
+            out = Path(tmp) / f"{name.replace('/', '-')}.onnx"
+            quantize_int8(
+                args.model, out, calib, timing_runs=1, reduce_range=reduce, calibration=calibration
+            )
+            paths[f"int8 {name}"] = out
         ms224 = bare_ms(list(paths.values()), (224, 640), args.threads)
         ms384 = bare_ms(list(paths.values()), (384, 640), args.threads)
         ort = import_onnxruntime()
@@ -65,20 +82,21 @@ def main() -> None:
         x, _ = letterbox(read_image(first), 640)  # objectness on a real validation frame
         ref = ort.InferenceSession(str(args.model), providers=["CPUExecutionProvider"])
         ref_obj = ref.run(None, {"images": x})[0][0, :, 4]
-        print("| model | vehicle AP50 | vehicle AP70 | Car AP50 | Car AP70 | objectness corr |"
-              " ms 640x224 | ms 640x384 |")  # fmt: skip
-        print("|---|---:|---:|---:|---:|---:|---:|---:|")
+        sets = {"object frames": args.val} | ({"sequence": args.tracking} if args.tracking else {})
+        print("| model | " + " | ".join(f"{s} vehicle AP50 | AP70" for s in sets) +
+              " | objectness corr | ms 640x224 | ms 640x384 |")  # fmt: skip
+        print("|---|" + "---:|" * (2 * len(sets) + 3))
         for (name, path), t224, t384 in zip(paths.items(), ms224, ms384, strict=True):
             detector = OnnxDetector(path, conf=AP_CONF, iou=AP_NMS_IOU, threads=args.threads)
-            result = evaluate(EvalConfig(data=args.val, model=path), detector=detector)
-            ap = result.detection
-            assert ap is not None
+            cells = []
+            for data in sets.values():
+                ap = evaluate(EvalConfig(data=data, model=path), detector=detector).detection
+                assert ap is not None
+                cells += [f"{ap['vehicle']['ap50']:.3f}", f"{ap['vehicle']['ap70']:.3f}"]
             session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
             obj = session.run(None, {"images": x})[0][0, :, 4]
             corr = float(np.corrcoef(ref_obj, obj)[0, 1])
-            print(f"| {name} | {ap['vehicle']['ap50']:.3f} | {ap['vehicle']['ap70']:.3f} | "
-                  f"{ap['Car']['ap50']:.3f} | {ap['Car']['ap70']:.3f} | {corr:.3f} | "
-                  f"{t224:.1f} | {t384:.1f} |")  # fmt: skip
+            print(f"| {name} | {' | '.join(cells)} | {corr:.3f} | {t224:.1f} | {t384:.1f} |")
 
 
 if __name__ == "__main__":

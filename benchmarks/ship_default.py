@@ -1,7 +1,7 @@
 """Ship a trained detector as the default: ONNX, its int8 copy and a fine-tunable checkpoint.
 
 Writes into models/ (replacing what is there): `default.onnx` (fp32, verified against
-PyTorch), `default-int8.onnx` (static int8, 7-bit weights, calibrated on CALIB: training-pool
+PyTorch), `default-int8.onnx` (static int8, 7-bit weights, entropy ranges from CALIB: training-pool
 frames, never validation frames) and `default.pt` (the EMA weights in fp16 with the model and
 training config, no optimizer state: what `monodist train --init default` starts from).
 

@@ -8,7 +8,7 @@ its frames at (640x224 for KITTI, 640x384 for 16:9, ...). A session that stops m
 with `--resume`.
 
 Usage: python benchmarks/train_default.py --data /work/cache/detector --out /work/runs/default
-           [--init /work/cache/default_init.pt] [--epochs 10] [--resume]
+           [--init models/default.pt] [--epochs 10] [--lr0 0.01] [--resume]
 """
 
 from __future__ import annotations
@@ -27,6 +27,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="run folder")
     parser.add_argument("--init", type=Path, default=None, help="checkpoint to start from")
     parser.add_argument("--epochs", type=int, default=10)
+    parser.add_argument("--lr0", type=float, default=0.01, help="peak learning rate")
+    parser.add_argument("--warmup-epochs", type=float, default=1.0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--resume", action="store_true")
     args = parser.parse_args()
@@ -44,8 +46,8 @@ def main() -> None:
         resume=args.resume,
         mosaic=True,
         workers=1,
-        lr0=0.01,
-        warmup_epochs=1.0,
+        lr0=args.lr0,
+        warmup_epochs=args.warmup_epochs,
     )
     train(config, progress=False)
 

@@ -326,6 +326,14 @@ def test_arch_choices_match_the_model_zoo() -> None:
     assert tuple(a.value for a in Arch) == ARCHS
 
 
+def test_calibration_choices_match_the_quantiser() -> None:
+    pytest.importorskip("torch")
+    from monodist.cli import Calibration
+    from monodist.train.export import CALIBRATIONS
+
+    assert tuple(c.value for c in Calibration) == CALIBRATIONS
+
+
 def test_train_and_export_errors_are_one_line(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     assert_one_line_error(runner.invoke(app, ["export"]), "--out")

@@ -108,6 +108,29 @@ def test_int8_export(exported: ExportReport, tmp_path: Path) -> None:
     assert np.median(np.abs(int8[0, :, :2] - fp32[0, :, :2])) < 8  # centres, input pixels
 
 
+def test_int8_calibrates_on_frames_of_different_shapes(
+    exported: ExportReport, tmp_path: Path
+) -> None:
+    # a KITTI frame letterboxes to 640x224, a 16:9 frame to 640x384: the histogram methods
+    # must see them one at a time instead of stacking their activations
+    import cv2
+
+    wide = tmp_path / "wide.jpg"
+    cv2.imwrite(str(wide), cv2.resize(cv2.imread(str(KITTI_IMAGES[0])), (640, 360)))
+    images = [KITTI_IMAGES[0], wide]
+    for method in ("percentile", "entropy"):
+        report = quantize_int8(
+            exported.path, tmp_path / f"{method}.onnx", images, timing_runs=1, calibration=method
+        )
+        assert report.num_calib_images == 2
+        (out,) = _session(report.path).run(
+            ["output"], {"images": np.zeros((1, 3, 384, 640), np.float32)}
+        )
+        assert np.isfinite(out).all()
+    with pytest.raises(MonodistError, match="unknown calibration 'kl'"):
+        quantize_int8(exported.path, tmp_path / "x.onnx", images, calibration="kl")
+
+
 def test_failed_verification_raises_and_leaves_no_file(tmp_path: Path, monkeypatch) -> None:
     def off_by_one_percent(self, images: torch.Tensor) -> torch.Tensor:
         return 1.01 * decode_outputs(self.model(images), self.model.anchors, self.model.strides)

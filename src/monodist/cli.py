@@ -263,9 +263,7 @@ def _model_path(model: Path | None, precision: Precision = Precision.auto) -> tu
     choice = choose_precision(precision.value, cpu_features())
     found = default_model_path(choice.precision)
     if found is None:
-        raise MonodistError(
-            f"no default model is installed ({choice.label()}); pass --model FILE"
-        )
+        raise MonodistError(f"no default model is installed ({choice.label()}); pass --model FILE")
     return found, choice.label()
 
 
@@ -718,6 +716,14 @@ class Arch(StrEnum):
     cbam_yolov7_tiny = "cbam-yolov7-tiny"
 
 
+class Calibration(StrEnum):
+    """int8 activation-range methods (monodist.train.export.CALIBRATIONS; a test keeps both)."""
+
+    entropy = "entropy"
+    minmax = "minmax"
+    percentile = "percentile"
+
+
 class Assign(StrEnum):
     """Label assignment: YOLOv7's SimOTA-style ("ota") or YOLOv5's ratio rule."""
 
@@ -814,14 +820,16 @@ def train(
         Path | None,
         typer.Option(
             help="Validate on this KITTI folder and train on all of --data (no split).",
-            file_okay=False, exists=True,
+            file_okay=False,
+            exists=True,
         ),
     ] = None,
     paste_positions: Annotated[
         Path | None,
         typer.Option(
             help="Copy-paste vehicle crops at these boxes (x1 y1 x2 y2 as frame fractions a line).",
-            dir_okay=False, exists=True,
+            dir_okay=False,
+            exists=True,
         ),
     ] = None,
     quiet: QuietOpt = False,
@@ -928,6 +936,10 @@ def export(
     calib_images: Annotated[
         Path | None, typer.Option(help="Images to calibrate --int8 on (a folder or one file).")
     ] = None,
+    calibration: Annotated[
+        Calibration,
+        typer.Option(help="How --int8 sets activation ranges (entropy: closest to fp32)."),
+    ] = Calibration.entropy,
     num_classes: Annotated[
         int | None, typer.Option(min=1, help="Classes of random weights (without --names).")
     ] = None,
@@ -960,6 +972,7 @@ def export(
             opset=opset,
             int8=int8,
             calib_images=calib_images,
+            calibration=calibration.value,
             num_classes=num_classes,
             names=None if names is None else read_names_file(names),
             training_data=training_data,

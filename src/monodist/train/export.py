@@ -51,6 +51,7 @@ from monodist.train.model import (
 
 PARITY_TOLERANCE = 1e-4
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+CALIBRATIONS = ("entropy", "minmax", "percentile")  # activation range methods of quantize_int8
 
 
 @dataclass(frozen=True)
@@ -284,6 +285,7 @@ def quantize_int8(
     *,
     timing_runs: int = 7,
     reduce_range: bool = True,
+    calibration: str = "entropy",
 ) -> Int8Report:
     """Static QDQ int8 copy of an exported model, calibrated on letterboxed images.
 
@@ -294,6 +296,10 @@ def quantize_int8(
     a Skylake-class Xeon); 2 * 255 * 63 fits, so the model computes the same on every x86 CPU.
     `reduce_range=False` gives the 8-bit layout, for comparing the two
     (benchmarks/int8_layouts.py).
+    Activation ranges (`calibration`): "entropy" (onnxruntime's KL-divergence thresholds, the
+    default) came closest to fp32 on the validation drives; "minmax" takes each tensor's extremes
+    and "percentile" its 99.999th percentile (models/README.md has the figures). The histogram
+    methods see one image at a time, so calibration images may differ in shape.
     Kept float: the box decoding tail and the three 1x1 head convs (uint8
     box coordinates would be ~5 px coarse at 1248 px, and those convs are a tiny share of the
     work), and the CBAM modules (nodes under `/cbam/`): onnxruntime has no uint8 kernels for
@@ -304,9 +310,14 @@ def quantize_int8(
     """
     import onnx
 
+    if calibration not in CALIBRATIONS:
+        raise MonodistError(
+            f"unknown calibration {calibration!r}, expected one of {', '.join(CALIBRATIONS)}"
+        )
     ort = import_onnxruntime()
     from onnxruntime.quantization import (
         CalibrationDataReader,
+        CalibrationMethod,
         QuantFormat,
         QuantType,
         quantize_static,
@@ -319,8 +330,17 @@ def quantize_int8(
         raise MonodistError("int8 quantisation needs at least one calibration image", fp32_path)
 
     class Reader(CalibrationDataReader):
+        # __len__ and set_range let onnxruntime calibrate in slices (CalibStridedMinMax, which
+        # despite its name serves every method): one image per slice, so the histogram
+        # methods never stack activations of different shapes.
         def __init__(self) -> None:
-            self._it: Iterator[np.ndarray] = iter(inputs)
+            self.set_range(0, len(inputs))
+
+        def __len__(self) -> int:
+            return len(inputs)
+
+        def set_range(self, start_index: int, end_index: int) -> None:
+            self._it: Iterator[np.ndarray] = iter(inputs[start_index:end_index])
 
         def get_next(self) -> dict[str, np.ndarray] | None:
             x = next(self._it, None)
@@ -346,6 +366,12 @@ def quantize_int8(
                 per_channel=True,
                 reduce_range=reduce_range,  # 7-bit weights: no 16-bit saturation without VNNI
                 nodes_to_exclude=keep_float,
+                calibrate_method={
+                    "entropy": CalibrationMethod.Entropy,
+                    "minmax": CalibrationMethod.MinMax,
+                    "percentile": CalibrationMethod.Percentile,
+                }[calibration],
+                extra_options={"CalibStridedMinMax": 1, "CalibPercentile": 99.999},
             )
     fp32_props = onnx.load(str(fp32_path), load_external_data=False).metadata_props
     _write_metadata(output, {p.key: p.value for p in fp32_props})
@@ -372,6 +398,7 @@ def export_from_checkpoint(
     opset: int = 17,
     int8: bool = False,
     calib_images: Path | None = None,
+    calibration: str = "entropy",
     num_classes: int | None = None,
     names: Sequence[str] | None = None,
     training_data: str | None = None,
@@ -384,7 +411,8 @@ def export_from_checkpoint(
     Explicit `names` / `training_data` win. Random weights (seed 0) are for smoke tests of the
     runtime; they need `arch` and `names` or `num_classes`. With `int8`, the quantised copy is
     written next to `output` as `<stem>-int8.onnx`, calibrated on the images in `calib_images`
-    (a folder or one file). Raises MonodistError on any bad input, naming the file.
+    (a folder or one file) with the `calibration` method of `quantize_int8`. Raises
+    MonodistError on any bad input, naming the file.
     """
     calib = _calibration_images(calib_images) if int8 else []
     if weights is None:
@@ -421,7 +449,9 @@ def export_from_checkpoint(
     if int8:
         out = Path(output)
         int8_path = out.with_name(f"{out.stem}-int8{out.suffix or '.onnx'}")
-        report = replace(report, int8=quantize_int8(out, int8_path, calib, imgsz))
+        report = replace(
+            report, int8=quantize_int8(out, int8_path, calib, imgsz, calibration=calibration)
+        )
     return report
 
 
