@@ -4,20 +4,27 @@ Writes into models/ (replacing what is there): `default.onnx` (fp32, verified ag
 PyTorch), `default-int8.onnx` (static int8, 7-bit weights, entropy ranges from CALIB: training-pool
 frames, never validation frames) and `default.pt` (the EMA weights in fp16 with the model and
 training config, no optimizer state: what `monodist train --init default` starts from).
+Then scores both ONNX files on each --val folder (by-drive validation frames) and writes the
+int8 model's loss to fp32, (AP50, AP70), the worst over the folders, into its metadata
+(`int8_loss`): `--precision auto` picks int8 only where that loss is within tolerance.
 
 Usage: python benchmarks/ship_default.py --weights /work/runs/default/best.pt
-           --calib-images /work/cache/calib200 [--models models]
+           --calib-images /work/cache/calib200 --val /work/cache/detector/val/object
+           [--val /work/cache/detector/val/tracking] [--models models]
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
+from monodist.detector import OnnxDetector
+from monodist.evaluate import AP_CONF, AP_NMS_IOU, EvalConfig, evaluate
 from monodist.train.checkpoint import read_checkpoint, save_checkpoint
-from monodist.train.export import export_from_checkpoint
+from monodist.train.export import _write_metadata, export_from_checkpoint
 
 TRAINING_DATA = (
     "12 labelled KITTI object frames (11 raw drives) + 1,351 frames pseudo-labelled by a "
@@ -27,10 +34,28 @@ TRAINING_DATA = (
 )
 
 
+def vehicle_ap(model: Path, data: Path) -> tuple[float, float]:
+    detector = OnnxDetector(model, conf=AP_CONF, iou=AP_NMS_IOU, threads=2)
+    ap = evaluate(EvalConfig(data=data, model=model), detector=detector).detection
+    assert ap is not None
+    return ap["vehicle"]["ap50"], ap["vehicle"]["ap70"]
+
+
+def int8_loss(fp32: Path, int8: Path, folders: list[Path]) -> tuple[float, float]:
+    """(AP50, AP70) of fp32 minus int8, the worst over the validation folders, rounded."""
+    losses = []
+    for data in folders:
+        (f50, f70), (q50, q70) = vehicle_ap(fp32, data), vehicle_ap(int8, data)
+        print(f"{data}: vehicle AP50 / AP70 fp32 {f50:.3f} / {f70:.3f}, int8 {q50:.3f} / {q70:.3f}")
+        losses.append((f50 - q50, f70 - q70))
+    return (round(max(a for a, _ in losses), 4), round(max(b for _, b in losses), 4))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--weights", type=Path, required=True)
     parser.add_argument("--calib-images", type=Path, required=True)
+    parser.add_argument("--val", type=Path, action="append", required=True)
     parser.add_argument("--models", type=Path, default=Path("models"))
     args = parser.parse_args()
     report = export_from_checkpoint(
@@ -44,6 +69,9 @@ def main() -> None:
         q = report.int8
         print(f"{q.path}: {q.int8_ms:.1f} ms vs {q.fp32_ms:.1f} ms fp32 at {q.timing_hw}, "
               f"{q.num_calib_images} calibration images")  # fmt: skip
+        loss = int8_loss(report.path, q.path, args.val)
+        _write_metadata(q.path, replace(OnnxDetector(q.path).metadata, int8_loss=loss).to_props())
+        print(f"{q.path}: int8 loses {loss[0]:.3f} AP50 / {loss[1]:.3f} AP70 to fp32 (metadata)")
     ckpt = read_checkpoint(args.weights)
     slim = {k: v for k, v in ckpt.items() if k != "train_state"}
     slim["state_dict"] = {

@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from monodist.cli import app
 from monodist.cpu import CpuFeatures, choose_precision, cpu_features
+from monodist.metadata import ModelMetadata
 
 ZEN4 = """processor\t: 0
 vendor_id\t: AuthenticAMD
@@ -45,9 +46,25 @@ EXAMPLES = Path(__file__).parents[1] / "examples" / "kitti"
 def test_flags_and_the_auto_rule(text: str, vnni: bool, bf16: bool, auto: str) -> None:
     cpu = CpuFeatures.from_cpuinfo(text)
     assert (cpu.vnni, cpu.bf16) == (vnni, bf16)
-    assert choose_precision("auto", cpu).label() == auto
+    assert choose_precision("auto", cpu, int8_loss=(0.004, 0.0)).label() == auto
     assert choose_precision("fp32", cpu).label() == "fp32 (asked for)"
     assert choose_precision("int8", cpu).precision == "int8"
+
+
+def test_auto_keeps_fp32_where_int8_is_less_accurate() -> None:
+    cpu = CpuFeatures.from_cpuinfo(ZEN4)
+    assert choose_precision("auto", cpu, (0.01, 0.02)).label() == "int8 (VNNI)"  # tolerance
+    lossy = choose_precision("auto", cpu, (0.024, 0.011))
+    assert lossy.label() == "fp32 (VNNI, but int8 loses 0.024 AP50 / 0.011 AP70)"
+    assert choose_precision("auto", cpu, (0.0, 0.03)).precision == "fp32"
+    assert choose_precision("auto", cpu).label() == "fp32 (VNNI, int8 accuracy not measured)"
+    assert choose_precision("int8", cpu, (0.5, 0.5)).label() == "int8 (asked for)"
+
+
+def test_int8_loss_travels_in_the_model_metadata() -> None:
+    meta = ModelMetadata(names=("Car",), int8_loss=(0.008, 0.012))
+    assert ModelMetadata.from_props(meta.to_props()) == meta
+    assert ModelMetadata.from_props(ModelMetadata(names=("Car",)).to_props()).int8_loss is None
 
 
 def test_describe_names_the_model_and_the_relevant_flags() -> None:

@@ -258,9 +258,11 @@ def _model_path(model: Path | None, precision: Precision = Precision.auto) -> tu
             raise MonodistError("--precision picks a shipped model; with --model the file decides")
         return model, "given"
     from monodist.cpu import choose_precision, cpu_features
-    from monodist.detector import default_model_path
+    from monodist.detector import default_model_path, int8_loss_of
 
-    choice = choose_precision(precision.value, cpu_features())
+    cpu = cpu_features()
+    int8 = default_model_path("int8") if precision == Precision.auto and cpu.vnni else None
+    choice = choose_precision(precision.value, cpu, int8_loss_of(int8) if int8 else None)
     found = default_model_path(choice.precision)
     if found is None:
         raise MonodistError(f"no default model is installed ({choice.label()}); pass --model FILE")

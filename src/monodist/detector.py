@@ -52,6 +52,15 @@ def default_model_path(precision: str = "fp32") -> Path | None:
     return shipped_model("default-int8.onnx" if precision == "int8" else "default.onnx")
 
 
+def int8_loss_of(model: Path) -> tuple[float, float] | None:
+    """The (AP50, AP70) an int8 model loses to fp32 on validation, from its metadata."""
+    props = dict(_open_session(model).get_modelmeta().custom_metadata_map)
+    try:
+        return ModelMetadata.from_props(props).int8_loss
+    except (KeyError, ValueError, TypeError):
+        return None
+
+
 def _providers(device: str, available: Sequence[str]) -> tuple[list[Any], bool]:
     """onnxruntime providers for a device name, and whether CUDA is required."""
     name, _, index = device.lower().partition(":")

@@ -26,6 +26,9 @@ class ModelMetadata:
     training_data: str = ""
     monodist_version: str = ""
     format: str = FORMAT
+    # int8 copies only: (AP50, AP70) that fp32 scores above this model on the validation frames
+    # it was shipped with; None where nobody measured it. `--precision auto` reads it.
+    int8_loss: tuple[float, float] | None = None
 
     def to_props(self) -> dict[str, str]:
         """Metadata as ONNX `metadata_props` strings (JSON encoded)."""
@@ -40,4 +43,7 @@ class ModelMetadata:
         values["names"] = tuple(str(n) for n in values["names"])
         if "strides" in values:
             values["strides"] = tuple(int(s) for s in values["strides"])
+        if values.get("int8_loss") is not None:
+            ap50, ap70 = values["int8_loss"]
+            values["int8_loss"] = (float(ap50), float(ap70))
         return cls(**values)
