@@ -143,7 +143,8 @@ DeviceOpt = Annotated[Device, typer.Option(help="Run the model on cpu, cuda or a
 
 
 class Precision(StrEnum):
-    """Which shipped model runs: auto picks int8 where the CPU has VNNI (monodist.cpu)."""
+    """Which shipped model runs: auto picks int8 where the CPU has VNNI and int8 is as accurate
+    as fp32 (monodist.cpu)."""
 
     auto = "auto"
     fp32 = "fp32"
@@ -154,8 +155,8 @@ PrecisionOpt = Annotated[
     Precision,
     typer.Option(
         help="Precision of the shipped model: auto takes int8 where the CPU has VNNI "
-        "(about 2x faster there; its accuracy is in models/README.md), else fp32. "
-        "Not with --model."
+        "(about 2x faster there) and the int8 copy is within 0.01 AP50 / 0.02 AP70 of fp32 "
+        "on validation (models/README.md), else fp32. Not with --model."
     ),
 ]
 ThreadsOpt = Annotated[
