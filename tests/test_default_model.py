@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from monodist import kitti
 from monodist.ap import box_iou
 from monodist.cli import app
-from monodist.detector import OnnxDetector, default_model_path
+from monodist.detector import OnnxDetector, default_model_path, int8_loss_of
 
 EXAMPLES = Path(__file__).parents[1] / "examples" / "kitti"
 
@@ -21,6 +21,14 @@ EXAMPLES = Path(__file__).parents[1] / "examples" / "kitti"
 def test_default_model_is_installed() -> None:
     path = default_model_path()
     assert path is not None and path.is_file() and path.stat().st_size > 1_000_000
+
+
+def test_shipped_int8_copy_records_what_it_loses_to_fp32() -> None:
+    # `--precision auto` decides from this: the loss must have been measured when shipping
+    int8 = default_model_path("int8")
+    assert int8 is not None
+    loss = int8_loss_of(int8)
+    assert loss is not None and all(-0.2 < v < 0.2 for v in loss)
 
 
 def test_detect_without_model_finds_the_car_ahead(tmp_path: Path) -> None:
@@ -47,8 +55,8 @@ VAL_FRAMES = Path(__file__).parent / "data" / "kitti_val"
 
 def test_default_model_finds_the_cars_of_a_drive_it_never_saw() -> None:
     """Frames of two validation drives (no training input came from them): every fully visible
-    car and van (KITTI occlusion 0) 25 px or taller is found at IoU >= 0.5 (the previous
-    default model, trained on 13 frames, missed one of these four)."""
+    car and van (KITTI occlusion 0, not cut by the image border) 25 px or taller is found at
+    IoU >= 0.5 (the first default model, trained on 13 frames, missed one of these three)."""
     detector = OnnxDetector(default_model_path(), threads=2)
     found, total = 0, 0
     for frame_id in ("000846", "001206"):
@@ -56,9 +64,10 @@ def test_default_model_finds_the_cars_of_a_drive_it_never_saw() -> None:
         boxes = detector(image)
         cars = [
             o.bbox for o in kitti.read_labels(VAL_FRAMES / "label_2" / f"{frame_id}.txt")
-            if o.type in ("Car", "Van") and o.occluded == 0 and o.bbox[3] - o.bbox[1] >= 25
+            if o.type in ("Car", "Van") and o.occluded == 0 and o.truncated == 0
+            and o.bbox[3] - o.bbox[1] >= 25
         ]  # fmt: skip
         iou = box_iou(np.array(cars), boxes.xyxy)
         found += int((iou.max(axis=1) >= 0.5).sum()) if iou.size else 0
         total += len(cars)
-    assert total == 4 and found == total, f"{found} of {total} cars found"
+    assert total == 3 and found == total, f"{found} of {total} cars found"

@@ -21,7 +21,9 @@ per column keeps box coordinates (hundreds of pixels) from hiding errors in the 
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import io
 import statistics
 import tempfile
 import time
@@ -354,7 +356,8 @@ def quantize_int8(
         quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
         graph = onnx.load(str(pre))
         keep_float = _float_tail(graph) + [n.name for n in graph.graph.node if "/cbam/" in n.name]
-        with warnings.catch_warnings():
+        # onnxruntime's histogram calibrators print their bin counts: keep stdout for our lines
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
             quantize_static(
                 str(pre),
