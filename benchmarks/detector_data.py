@@ -68,9 +68,11 @@ def paste_positions(labels_only: Path, drives: dict[str, str]) -> np.ndarray:
             continue
         intr = load_calib(labels_only / "calib" / label.name)
         w, h = kitti_frame_size(intr.fx, intr.cx, intr.cy)
-        rows += [[o.bbox[0] / w, o.bbox[1] / h, o.bbox[2] / w, o.bbox[3] / h]
-                 for o in read_labels(label)
-                 if o.type in ("Car", "Van", "Truck") and o.truncated < 0.1 and o.occluded == 0]
+        rows += [
+            [o.bbox[0] / w, o.bbox[1] / h, o.bbox[2] / w, o.bbox[3] / h]
+            for o in read_labels(label)
+            if o.type in ("Car", "Van", "Truck") and o.truncated < 0.1 and o.occluded == 0
+        ]
     return np.clip(np.array(rows, np.float32), 0, 1)
 
 
