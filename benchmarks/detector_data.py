@@ -134,7 +134,7 @@ def main() -> None:
 def label_pool(args: argparse.Namespace, parts: dict[str, Path]) -> None:
     """Pseudo-label every still and a share of every clip, in two processes."""
     data = args.shared / "data"
-    # unlabelled sources, minus those of a validation drive, minus those of a validation drive
+    # unlabelled sources, minus those of a validation drive
     still_dirs = [data / "unlabelled", *sorted(p for p in (data / "unlabelled_more").iterdir()
                                                if p.is_dir())]  # fmt: skip
     stills = [p for d in still_dirs for p in sorted(d.iterdir())

@@ -23,8 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from monodist.cpu import choose_precision, cpu_features
-from monodist.detector import OnnxDetector
-from monodist.evaluate import AP_CONF, AP_NMS_IOU, EvalConfig, evaluate
+from monodist.evaluate import EvalConfig, evaluate
 from monodist.io.sources import read_image
 from monodist.preprocess import letterbox
 from monodist.runtime import import_onnxruntime
@@ -87,10 +86,9 @@ def main() -> None:
               " | objectness corr | ms 640x224 | ms 640x384 |")  # fmt: skip
         print("|---|" + "---:|" * (2 * len(sets) + 3))
         for (name, path), t224, t384 in zip(paths.items(), ms224, ms384, strict=True):
-            detector = OnnxDetector(path, conf=AP_CONF, iou=AP_NMS_IOU, threads=args.threads)
             cells = []
             for data in sets.values():
-                ap = evaluate(EvalConfig(data=data, model=path), detector=detector).detection
+                ap = evaluate(EvalConfig(data=data, model=path, threads=args.threads)).detection
                 assert ap is not None
                 cells += [f"{ap['vehicle']['ap50']:.3f}", f"{ap['vehicle']['ap70']:.3f}"]
             session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])

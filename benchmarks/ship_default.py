@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from monodist.detector import OnnxDetector
-from monodist.evaluate import AP_CONF, AP_NMS_IOU, EvalConfig, evaluate
+from monodist.evaluate import EvalConfig, evaluate
 from monodist.train.checkpoint import read_checkpoint, save_checkpoint
 from monodist.train.export import _write_metadata, export_from_checkpoint
 
@@ -35,8 +35,7 @@ TRAINING_DATA = (
 
 
 def vehicle_ap(model: Path, data: Path) -> tuple[float, float]:
-    detector = OnnxDetector(model, conf=AP_CONF, iou=AP_NMS_IOU, threads=2)
-    ap = evaluate(EvalConfig(data=data, model=model), detector=detector).detection
+    ap = evaluate(EvalConfig(data=data, model=model, threads=2)).detection
     assert ap is not None
     return ap["vehicle"]["ap50"], ap["vehicle"]["ap70"]
 

@@ -53,11 +53,14 @@ def default_model_path(precision: str = "fp32") -> Path | None:
 
 
 def int8_loss_of(model: Path) -> tuple[float, float] | None:
-    """The (AP50, AP70) an int8 model loses to fp32 on validation, from its metadata."""
-    props = dict(_open_session(model).get_modelmeta().custom_metadata_map)
+    """The (AP50, AP70) an int8 model loses to fp32 on validation, from its metadata.
+
+    Read from the file's protobuf, not through an onnxruntime session: `--precision auto`
+    asks this at every start on VNNI CPUs, and a session costs 0.17 s against 2 ms.
+    """
     try:
-        return ModelMetadata.from_props(props).int8_loss
-    except (KeyError, ValueError, TypeError):
+        return ModelMetadata.from_props(_metadata_props(Path(model))).int8_loss
+    except (KeyError, ValueError, TypeError, IndexError, UnicodeDecodeError):
         return None
 
 
@@ -286,8 +289,9 @@ class OnnxDetector:
 def _protobuf_fields(data: memoryview) -> dict[int, list[int | memoryview]]:
     """Top-level fields of a protobuf message: field number -> values (varints or bytes).
 
-    Just enough protobuf to read ModelProto's opset_import without the onnx package, which is
-    not a runtime dependency. A memoryview, so skipping the graph (megabytes) copies nothing.
+    Just enough protobuf to read ModelProto's opset_import and metadata_props without the onnx
+    package, which is not a runtime dependency. A memoryview, so skipping the graph (megabytes)
+    copies nothing.
     """
     fields: dict[int, list[int | memoryview]] = {}
     pos, end = 0, len(data)
@@ -333,6 +337,22 @@ def _opsets(model: Path) -> str:
         return ", ".join(opsets) or "unknown"
     except (ValueError, IndexError, UnicodeDecodeError):
         return "unknown"
+
+
+def _metadata_props(model: Path) -> dict[str, str]:
+    """The model's metadata_props (ModelProto field 14: key 1, value 2)."""
+
+    def text(entry: dict[int, list[int | memoryview]], number: int) -> str:
+        value = entry.get(number, [memoryview(b"")])[0]
+        if not isinstance(value, memoryview):
+            raise ValueError(f"metadata field {number} is not a string")
+        return bytes(value).decode()
+
+    props = {}
+    for raw in _protobuf_fields(memoryview(model.read_bytes())).get(14, []):
+        entry = _protobuf_fields(raw) if isinstance(raw, memoryview) else {}
+        props[text(entry, 1)] = text(entry, 2)
+    return props
 
 
 def model_info(path: Path) -> dict[str, str]:
