@@ -294,7 +294,7 @@ def test_bad_inputs_fail_one_by_one(tmp_path: Path, model: Path) -> None:
     for reason in failed.values():
         assert reason and "\n" not in reason and "Traceback" not in reason
     table = result.stderr
-    assert "failed input" in table and all(rel in table for rel in failed)
+    assert "reason" in table and all(rel in table for rel in failed)
     assert "2 done, 6 failed" in result.stdout
     assert len(outputs(out)) == 2  # no CSV for a failed input
 

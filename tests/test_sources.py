@@ -226,14 +226,70 @@ def test_folder_without_images(tmp_path: Path) -> None:
     assert "no image files" in str(_error(tmp_path))
 
 
-def test_damaged_image_inside_a_folder_after_good_ones(tmp_path: Path) -> None:
-    shutil.copy(KITTI_PNG, tmp_path / "000000.png")
-    (tmp_path / "000001.png").write_bytes(b"garbage")
-    source = open_source(tmp_path)
-    frames = iter(source)
-    assert next(frames).index == 0
-    with pytest.raises(MonodistError, match=r"000001\.png"):
-        next(frames)
+def damaged_sequence(folder: Path, n: int = 10, bad: dict[int, bytes] | None = None) -> Path:
+    """`n` copies of the KITTI frame as 000000.png ...; the files in `bad` get those bytes
+    (default: the 4th truncated to half, the 6th empty, the 8th random bytes)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    data = KITTI_PNG.read_bytes()
+    rng = np.random.default_rng(0)
+    bad = bad if bad is not None else {
+        3: data[: len(data) // 2], 5: b"", 7: rng.integers(0, 256, 5000, np.uint8).tobytes()
+    }  # fmt: skip
+    for i in range(n):
+        (folder / f"{i:06d}.png").write_bytes(bad.get(i, data))
+    return folder
+
+
+def test_damaged_images_inside_a_folder_are_skipped_and_named(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    source = open_source(damaged_sequence(tmp_path / "seq"))
+    with caplog.at_level(logging.WARNING, logger="monodist"):
+        frames = list(source)
+    # the good frames keep their own numbers and times: tracking sees the gaps
+    assert [f.index for f in frames] == [0, 1, 2, 4, 6, 8, 9]
+    assert [f.time_s for f in frames] == pytest.approx([0, 0.1, 0.2, 0.4, 0.6, 0.8, 0.9])
+    assert [Path(p).name for p in source.skipped] == ["000003.png", "000005.png", "000007.png"]
+    warnings = [r.getMessage() for r in caplog.records]
+    assert len(warnings) == 3 and all("frame skipped" in w for w in warnings)
+    assert "truncated" in warnings[0] and "empty" in warnings[1]
+    assert source.is_time_sequence()
+    again = list(source)  # a second pass starts its bookkeeping afresh
+    assert len(again) == 7 and len(source.skipped) == 3
+
+
+def test_max_frames_counts_decoded_frames_only(tmp_path: Path) -> None:
+    source = open_source(damaged_sequence(tmp_path / "seq"), max_frames=5)
+    assert [f.index for f in source] == [0, 1, 2, 4, 6]
+
+
+def test_a_folder_none_of_whose_images_decodes_fails(tmp_path: Path) -> None:
+    folder = damaged_sequence(tmp_path / "seq", 3, {0: b"", 1: b"x", 2: b"\x89PNG"})
+    with pytest.raises(MonodistError, match="none of its 3 images could be decoded"):
+        list(open_source(folder))
+
+
+def test_an_image_above_the_pixel_limit_is_refused_from_its_header(tmp_path: Path) -> None:
+    """A PNG whose header says 20,000 x 20,000 (1.2 GB decoded) is refused before decoding."""
+    path = tmp_path / "bomb.png"
+    _, data = cv2.imencode(".png", np.zeros((20_000, 1, 3), np.uint8))  # header edited below
+    raw = bytearray(data.tobytes())
+    raw[16:24] = struct.pack(">II", 20_000, 20_000)  # the IHDR's width and height
+    path.write_bytes(bytes(raw))
+    with pytest.raises(MonodistError, match=r"20000x20000 pixels \(400 megapixels\).*limit of 100"):
+        read_image(path)
+    assert read_image(KITTI_PNG, max_pixels=1242 * 375).shape == (375, 1242, 3)
+    with pytest.raises(MonodistError, match=r"1242x375 pixels.*limit of 0\.4"):
+        read_image(KITTI_PNG, max_pixels=400_000)
+    with pytest.raises(MonodistError, match="--max-megapixels"):
+        open_source(KITTI_PNG, max_pixels=0)
+
+
+def test_a_video_above_the_pixel_limit_is_refused(tmp_path: Path, kitti_small: np.ndarray) -> None:
+    path = write_video(tmp_path / "clip.avi", kitti_small, 3)
+    with pytest.raises(MonodistError, match="310x94 pixels"):
+        open_source(path, max_pixels=20_000)
+    assert len(list(open_source(path, max_pixels=30_000))) == 3
 
 
 def test_bad_options() -> None:

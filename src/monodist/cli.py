@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import sys
 import traceback
@@ -57,6 +58,14 @@ DistanceOpt = Annotated[DistanceName, typer.Option(help="How distances are estim
 # ---------------------------------------------------------------------------------------------
 # Shared options, declared once.
 
+
+def _finite(value: float | None) -> float | None:
+    """Typer callback: refuse nan and inf, which pass every min/max check."""
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"must be a finite number, got {value}")
+    return value
+
+
 DebugOpt = Annotated[
     bool, typer.Option("--debug", help="Show the full traceback of an error.", show_default=False)
 ]
@@ -88,22 +97,38 @@ ImgszOpt = Annotated[
     int | None,
     typer.Option(min=32, help="Long side of the network input. Default: the model's (640)."),
 ]
-ConfOpt = Annotated[float, typer.Option(min=0.0, max=1.0, help="Score threshold.")]
-IouOpt = Annotated[float, typer.Option(min=0.0, max=1.0, help="NMS IoU threshold.")]
+ConfOpt = Annotated[
+    float, typer.Option(callback=_finite, min=0.0, max=1.0, help="Score threshold.")
+]
+IouOpt = Annotated[
+    float, typer.Option(callback=_finite, min=0.0, max=1.0, help="NMS IoU threshold.")
+]
 ClassesOpt = Annotated[
     str | None, typer.Option(help="Keep only these classes, comma separated: car,van,truck.")
 ]
 FpsOpt = Annotated[
     float,
-    typer.Option(help="Frame rate of image sequences, and of videos whose header has none."),
+    typer.Option(
+        callback=_finite, help="Frame rate of image sequences, and of videos whose header has none."
+    ),
 ]
 VidStrideOpt = Annotated[int, typer.Option(min=1, help="Keep every N-th frame.")]
 MaxFramesOpt = Annotated[
     int | None, typer.Option(min=1, help="Stop each input after N frames.", show_default=False)
 ]
+MaxMegapixelsOpt = Annotated[
+    float,
+    typer.Option(
+        callback=_finite,
+        min=0.0,
+        help="Refuse images and videos above this many megapixels a frame, read from the file "
+        "header before decoding (a small PNG can decode to gigabytes). 0: no limit.",
+    ),
+]
 CameraHeightOpt = Annotated[
     float | None,
     typer.Option(
+        callback=_finite,
         min=0.01,
         help="Camera height above the road in metres, for the ground and fused methods. "
         "Default: KITTI's 1.65.",
@@ -129,14 +154,23 @@ TrackOpt = Annotated[
     ),
 ]
 LaneOpt = Annotated[
-    float, typer.Option(min=0.01, help="In the ego path within this lateral offset (m).")
+    float,
+    typer.Option(
+        callback=_finite, min=0.01, help="In the ego path within this lateral offset (m)."
+    ),
 ]
-TtcCautionOpt = Annotated[float, typer.Option(min=0.01, help="Caution below this TTC (s).")]
-TtcDangerOpt = Annotated[float, typer.Option(min=0.01, help="Danger below this TTC (s).")]
+TtcCautionOpt = Annotated[
+    float, typer.Option(callback=_finite, min=0.01, help="Caution below this TTC (s).")
+]
+TtcDangerOpt = Annotated[
+    float, typer.Option(callback=_finite, min=0.01, help="Danger below this TTC (s).")
+]
 MinDistanceOpt = Annotated[
     float,
     typer.Option(
-        min=0.0, help="Caution for an in-path vehicle nearer than this (m), not receding."
+        callback=_finite,
+        min=0.0,
+        help="Caution for an in-path vehicle nearer than this (m), not receding.",
     ),
 ]
 DeviceOpt = Annotated[Device, typer.Option(help="Run the model on cpu, cuda or auto.")]
@@ -243,6 +277,10 @@ def _tracking_options(
     )
 
 
+def _max_pixels(megapixels: float) -> int | None:
+    return None if megapixels == 0 else max(1, round(megapixels * 1e6))
+
+
 def _split_classes(value: str | None) -> list[str] | None:
     if value is None:
         return None
@@ -293,18 +331,25 @@ def detect(
     ] = None,
     camera: CameraOpt = "P2",
     fx: Annotated[
-        float | None, typer.Option(help="Focal length in pixels (instead of --calib).")
+        float | None,
+        typer.Option(callback=_finite, help="Focal length in pixels (instead of --calib)."),
     ] = None,
-    fy: Annotated[float | None, typer.Option(help="Vertical focal length. Default: fx.")] = None,
+    fy: Annotated[
+        float | None, typer.Option(callback=_finite, help="Vertical focal length. Default: fx.")
+    ] = None,
     cx: Annotated[
-        float | None, typer.Option(help="Principal point x. Default: the frame centre.")
+        float | None,
+        typer.Option(callback=_finite, help="Principal point x. Default: the frame centre."),
     ] = None,
     cy: Annotated[
-        float | None, typer.Option(help="Principal point y. Default: the frame centre.")
+        float | None,
+        typer.Option(callback=_finite, help="Principal point y. Default: the frame centre."),
     ] = None,
     hfov: Annotated[
         float | None,
-        typer.Option(help="Horizontal field of view in degrees (an ideal camera)."),
+        typer.Option(
+            callback=_finite, help="Horizontal field of view in degrees (an ideal camera)."
+        ),
     ] = None,
     imgsz: ImgszOpt = None,
     conf: ConfOpt = 0.25,
@@ -328,6 +373,7 @@ def detect(
     fps: FpsOpt = 10.0,
     vid_stride: VidStrideOpt = 1,
     max_frames: MaxFramesOpt = None,
+    max_megapixels: MaxMegapixelsOpt = 100.0,
     track: TrackOpt = True,
     lane_half_width: LaneOpt = 1.8,
     ttc_caution: TtcCautionOpt = 4.0,
@@ -340,8 +386,8 @@ def detect(
 
     Writes OUT/detections.csv (one row per box), OUT/frames/STEM/FRAME.jpg (annotated)
     and, with --save-video, OUT/STEM.mp4 (STEM: the source's file or folder name).
-    Exit status: 0 done, 1 some source failed, 2 bad input (nothing processed),
-    130 interrupted.
+    Exit status: 0 done, 1 some source failed or some frames could not be decoded (each is
+    named; the others are kept), 2 bad input (nothing processed), 130 interrupted.
     """
     debug = _debug(ctx, debug)
     with _user_errors(debug), _cli_logging(debug):
@@ -386,6 +432,7 @@ def detect(
             fps=fps,
             vid_stride=vid_stride,
             max_frames=max_frames,
+            max_pixels=_max_pixels(max_megapixels),
             tracking=tracking,
         )
         if summary.frames == 0 and summary.failed and not summary.interrupted:
@@ -462,6 +509,7 @@ def batch(
     fps: FpsOpt = 10.0,
     vid_stride: VidStrideOpt = 1,
     max_frames: MaxFramesOpt = None,
+    max_megapixels: MaxMegapixelsOpt = 100.0,
     track: TrackOpt = True,
     lane_half_width: LaneOpt = 1.8,
     ttc_caution: TtcCautionOpt = 4.0,
@@ -474,7 +522,8 @@ def batch(
 
     Writes OUT/<input>/detections.csv per video or image folder, OUT/manifest.jsonl (one
     line per finished input) and OUT/summary.csv. Exit status: 0 all done, 1 some input
-    failed, 2 bad arguments, 130 interrupted (finish with --resume).
+    failed or is partial (frames that cannot be decoded), 2 bad arguments, 130 interrupted
+    (finish with --resume).
     """
     debug = _debug(ctx, debug)
     with _user_errors(debug), _cli_logging(debug):
@@ -510,6 +559,7 @@ def batch(
             fps=fps,
             vid_stride=vid_stride,
             max_frames=max_frames,
+            max_pixels=_max_pixels(max_megapixels),
             save_video=save_video,
             threads=threads or max(1, cores // n_workers),
             tracking=_tracking_options(
@@ -596,12 +646,15 @@ def eval_(
         typer.Option(help="KITTI classes to evaluate, comma separated. Default: all five."),
     ] = None,
     max_depth: Annotated[
-        float, typer.Option(help="Score objects with 0 < z <= this depth (m).")
+        float, typer.Option(callback=_finite, help="Score objects with 0 < z <= this depth (m).")
     ] = 80.0,
     conf: Annotated[
         float,
         typer.Option(
-            min=0.0, max=1.0, help="Score threshold of the detections whose distances are scored."
+            callback=_finite,
+            min=0.0,
+            max=1.0,
+            help="Score threshold of the detections whose distances are scored.",
         ),
     ] = 0.25,
     imgsz: Annotated[
@@ -611,7 +664,8 @@ def eval_(
     threads: ThreadsOpt = None,
     track: TrackOpt = True,
     fps: Annotated[
-        float, typer.Option(help="Frame rate of tracking sequences (KITTI's: 10).")
+        float,
+        typer.Option(callback=_finite, help="Frame rate of tracking sequences (KITTI's: 10)."),
     ] = 10.0,
     json_path: Annotated[
         Path | None,
@@ -798,7 +852,12 @@ def train(
     resume: Annotated[bool, typer.Option("--resume", help="Continue OUT/last.pt.")] = False,
     split: Annotated[
         float | None,
-        typer.Option(min=0.0, max=1.0, help="Train fraction of the random split. Default: 0.7."),
+        typer.Option(
+            callback=_finite,
+            min=0.0,
+            max=1.0,
+            help="Train fraction of the random split. Default: 0.7.",
+        ),
     ] = None,
     seed: Annotated[int | None, typer.Option(help="Random seed. Default: 0.")] = None,
     classes: Annotated[
@@ -808,7 +867,9 @@ def train(
         ),
     ] = None,
     workers: Annotated[int | None, typer.Option(min=0, help="Data loader workers.")] = None,
-    lr0: Annotated[float | None, typer.Option(help="Initial learning rate. Default: 0.01.")] = None,
+    lr0: Annotated[
+        float | None, typer.Option(callback=_finite, help="Initial learning rate. Default: 0.01.")
+    ] = None,
     augment: Annotated[
         bool | None, typer.Option("--augment/--no-augment", help="Augmentation. Default: on.")
     ] = None,

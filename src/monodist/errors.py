@@ -3,19 +3,30 @@
 Every problem caused by input (a file, a flag, a model) is raised as `MonodistError`, whose
 message names the file and what is wrong in one line. The CLI prints that line and exits with
 `exit_code`; a traceback appears only with `--debug`. Anything else is a bug and keeps its
-traceback.
+traceback. The path is written with `monodist.names.printable`, so a file name that is not
+UTF-8 still prints.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from monodist.names import printable
+
 
 class MonodistError(Exception):
     """A user-facing error: one line naming the file (if any) and the problem."""
 
     def __init__(self, message: str, path: str | Path | None = None, exit_code: int = 2) -> None:
-        self.path = None if path is None else str(path)
+        self.path = None if path is None else printable(path)
         self.message = message
         self.exit_code = exit_code
         super().__init__(f"{self.path}: {message}" if self.path else message)
+
+
+class OutputError(MonodistError):
+    """Writing an output failed (disk full, no permission, the folder gone).
+
+    Unlike a bad input, which costs only itself, this stops the run: every later frame would fail
+    the same way. What was written before stays (the CSV is flushed frame by frame).
+    """

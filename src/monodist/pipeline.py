@@ -9,11 +9,17 @@
 What can go wrong, and what happens:
 - The calibration cannot give intrinsics for the first frame of the run: the MonodistError is
   raised before any output exists (nothing is written; the CLI exits 2).
-- A source is bad (missing, unreadable, not a video, a damaged image in a folder): it is logged
-  as one error line, the frames it gave before are kept, and the run goes on with the next
-  source. `RunSummary.exit_code` is then 1, or 2 if no frame at all was processed.
+- A frame cannot be decoded (a damaged image in a folder, a frame of a video): it is skipped
+  with one warning line, the source goes on, tracking bridges the gap (time comes from the
+  frame's number), and the summary counts and names the skipped frames. Exit code 1: the run
+  finished, but part of the input was lost.
+- A source is bad (missing, unreadable, not a video, a folder none of whose images decodes): it
+  is logged as one error line, the frames it gave before are kept, and the run goes on with the
+  next source. `RunSummary.exit_code` is then 1, or 2 if no frame at all was processed.
 - A video ends before its header's frame count: its frames are kept and the summary says it was
   cut short.
+- An output cannot be written (disk full, no permission): `OutputError` stops the run; the
+  CSV keeps every frame flushed before it.
 - Ctrl-C: the sinks are closed (the CSV holds every finished frame, videos are finalised) and
   the summary says the run was interrupted (exit code 130).
 """
@@ -34,9 +40,10 @@ import numpy as np
 from monodist.annotate import BoxAnnotator
 from monodist.detections import Detections
 from monodist.distance import DistanceMethod
-from monodist.errors import MonodistError
+from monodist.errors import MonodistError, OutputError
 from monodist.io.sinks import FrameResult, Sink
-from monodist.io.sources import DEFAULT_FPS, Frame, FrameSource, open_source
+from monodist.io.sources import DEFAULT_FPS, MAX_PIXELS, Frame, FrameSource, open_source
+from monodist.names import printable
 
 if TYPE_CHECKING:
     from monodist.camera import CalibrationSource
@@ -62,6 +69,7 @@ class SourceReport:
     boxes: int = 0
     cut_short: str = ""  # reason, e.g. "decoded 10 of 20 frames"; empty if it played in full
     error: str = ""  # the one-line error; empty if it did not fail
+    skipped: list[str] = field(default_factory=list)  # frames that could not be decoded
 
 
 @dataclass
@@ -94,13 +102,18 @@ class RunSummary:
         return [s for s in self.sources if s.cut_short]
 
     @property
+    def skipped(self) -> list[str]:
+        return [frame for s in self.sources for frame in s.skipped]
+
+    @property
     def exit_code(self) -> int:
-        """130 interrupted, 2 every source failed before a frame, 1 some failed, else 0."""
+        """130 interrupted, 2 every source failed before a frame, 1 some failed or some frames
+        were skipped, else 0."""
         if self.interrupted:
             return 130
         if self.failed:
             return 2 if self.frames == 0 else 1
-        return 0
+        return 1 if self.skipped else 0
 
     def line(self) -> str:
         """The one-line summary printed at the end of a run."""
@@ -112,11 +125,19 @@ class RunSummary:
         if self.cut_short:
             cut = ", ".join(f"{s.name} ({s.cut_short})" for s in self.cut_short)
             text += f"; {len(self.cut_short)} cut short: {cut}"
+        if self.skipped:
+            text += f"; {len(self.skipped)} skipped (cannot be decoded): {few(self.skipped)}"
         if self.failed:
             text += f"; {len(self.failed)} failed: {', '.join(s.name for s in self.failed)}"
         if self.outputs:
             text += f"; wrote {', '.join(str(p) for p in self.outputs)}"
         return text
+
+
+def few(names: Sequence[str], n: int = 3) -> str:
+    """The first `n` names, and how many more: "a.png, b.png, c.png and 4 more"."""
+    more = f" and {len(names) - n} more" if len(names) > n else ""
+    return ", ".join(names[:n]) + more
 
 
 def unique_stem(stem: str, used: set[str]) -> str:
@@ -158,14 +179,15 @@ def run(
     fps: float = DEFAULT_FPS,
     vid_stride: int = 1,
     max_frames: int | None = None,
+    max_pixels: int | None = MAX_PIXELS,
     tracking: TrackingOptions | None = None,
 ) -> RunSummary:
     """Detect and measure every frame of every source, feeding the results to `sinks`.
 
     sources: paths as given on the command line (opened here with `fps`, `vid_stride`,
-    `max_frames`) or FrameSource objects. The sinks are entered and closed here. tracking:
-    track boxes through each video and image sequence (not single images), with a fresh
-    tracker per source; None leaves the track fields empty. Raises
+    `max_frames`, `max_pixels`) or FrameSource objects. The sinks are entered and closed
+    here. tracking: track boxes through each video and image sequence (not single images),
+    with a fresh tracker per source; None leaves the track fields empty. Raises
     MonodistError only when the calibration fails on the run's first frame (before any output);
     every other input problem is recorded per source in the returned summary (see the module
     docstring).
@@ -182,17 +204,24 @@ def run(
         try:
             for spec in sources:
                 name = spec.name if isinstance(spec, FrameSource) else str(spec)
-                report = SourceReport(name=name)
+                report = SourceReport(name=printable(name))
                 summary.sources.append(report)
                 try:
                     if isinstance(spec, FrameSource):
                         source = spec
                     else:
-                        options = {"fps": fps, "vid_stride": vid_stride, "max_frames": max_frames}
-                        source = open_source(spec, **options)
+                        source = open_source(
+                            spec,
+                            fps=fps,
+                            vid_stride=vid_stride,
+                            max_frames=max_frames,
+                            max_pixels=max_pixels,
+                        )
                     report.kind = source.kind
                     report.stem = unique_stem(source.stem, used_stems)
                     _run_source(source, report, summary, stages)
+                except OutputError:
+                    raise  # not the input's fault: every later frame would fail the same way
                 except MonodistError as e:
                     report.error = str(e)
                     _log.error("%s", e)
@@ -238,6 +267,7 @@ def _run_source(
             sink.end_source()
         if bar is not None:
             bar.close()
+        report.skipped = list(source.skipped)
         if source.cut_short:
             report.cut_short = source.cut_reason or "ended early"
 

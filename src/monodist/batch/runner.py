@@ -6,8 +6,10 @@
         append its manifest line                  # only now: its outputs are complete
     write DIR/summary.csv; print the failed inputs
 
-Exit status: 0 all inputs done, 1 some failed, 130 interrupted (the unfinished inputs are
-redone by --resume).
+Exit status: 0 all inputs done, 1 some failed or partial (finished with frames that could not
+be decoded), 130 interrupted (the unfinished inputs are redone by --resume). Paths in the
+manifest are written with `monodist.names.printable` (a name that is not UTF-8 has its bytes
+as \\xNN).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from monodist.batch.manifest import COMPLETE, ManifestWriter, read_manifest, wri
 from monodist.batch.task import DetectOptions, InputResult, InputTask
 from monodist.cpu import cpu_features
 from monodist.errors import MonodistError
+from monodist.names import printable
 
 
 @dataclass(frozen=True)
@@ -58,23 +61,25 @@ class BatchSummary:
     def exit_code(self) -> int:
         if self.interrupted:
             return 130
-        return 1 if self.count("failed") else 0
+        return 1 if self.count("failed") or self.count("partial") else 0
 
     def line(self) -> str:
         head = "interrupted: " if self.interrupted else ""
         fps = self.frames / self.seconds if self.seconds > 0 else 0.0
+        partial = f"{self.count('partial')} partial, " if self.count("partial") else ""
         return (
-            f"{head}{len(self.entries)} inputs: {self.count('done')} done, "
+            f"{head}{len(self.entries)} inputs: {self.count('done')} done, {partial}"
             f"{self.count('failed')} failed, {self.count('skipped')} skipped (done before); "
             f"{self.frames} frames in {self.seconds:.1f} s ({fps:.1f} frames/s)"
         )
 
     def failed_table(self) -> str:
-        failed = [e for e in self.entries if e["status"] == "failed"]
+        """The failed and partial inputs with their reasons, one per line."""
+        failed = [e for e in self.entries if e["status"] in ("failed", "partial")]
         if not failed:
             return ""
         width = max(len(e["path"]) for e in failed)
-        lines = [f"{'failed input':<{width}}  reason"]
+        lines = [f"{'input':<{width}}  reason"]
         lines += [f"{e['path']:<{width}}  {e['error']}" for e in failed]
         return "\n".join(lines)
 
@@ -94,12 +99,12 @@ def _entry(item: BatchInput, result: InputResult, options: DetectOptions) -> dic
         size, mtime = item.fingerprint()
     except OSError:  # removed while the run went on: --resume will not take it as unchanged
         size, mtime = None, None
-    entry = {"path": item.rel, "kind": item.kind, "size": size, "mtime": mtime}
+    entry = {"path": printable(item.rel), "kind": item.kind, "size": size, "mtime": mtime}
     entry |= result.to_dict()
     del entry["rel"]
-    prefix = "" if item.rel == "." else f"{item.rel}/"
+    prefix = "" if item.rel == "." else f"{entry['path']}/"
     entry["outputs"] = [prefix + name for name in result.outputs]
-    entry["calib"] = None if item.calib is None else str(item.calib)
+    entry["calib"] = None if item.calib is None else printable(item.calib)
     entry["model"] = options.model.name
     entry["precision"] = options.precision
     entry["cpu"] = cpu_features().describe()  # so figures can be traced to hardware
@@ -143,7 +148,7 @@ def run_batch(config: BatchConfig) -> BatchSummary:
     todo: list[BatchInput] = []
     with ManifestWriter(out) as manifest:
         for item in found.inputs:
-            prev = previous.get(item.rel)
+            prev = previous.get(printable(item.rel))
             if prev is not None and prev["status"] in COMPLETE and _unchanged(prev, item):
                 entry = {**prev, "status": "skipped"}
                 manifest.append(entry)

@@ -4,7 +4,9 @@
 detector -> distance -> sinks exactly as `monodist detect` does, and publishes the outputs only
 when they are complete: each is written under a temporary name (`.partial`) and renamed at the
 end, so a killed run leaves no file under a final name that is not whole. It never raises for a
-bad input: the result says `failed` with a one-line reason.
+bad input: the result says `failed` with a one-line reason. An input some of whose frames could
+not be decoded keeps the others' outputs and says `partial`, with the skipped frames counted and
+the first few named.
 """
 
 from __future__ import annotations
@@ -24,11 +26,14 @@ import numpy as np
 
 from monodist.errors import MonodistError
 from monodist.io.sinks import FrameResult, Sink
+from monodist.io.sources import MAX_PIXELS
+from monodist.names import printable
 from monodist.track.stage import TrackingOptions
 
 # Classes whose nearest box is the summary's "closest vehicle" (KITTI and COCO names).
 VEHICLE_NAMES = frozenset({"car", "van", "truck", "bus"})
 PARTIAL = ".partial"
+NAMED_SKIPS = 10  # skipped frames named in a manifest line (all are counted)
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,7 @@ class DetectOptions:
     fps: float = 10.0
     vid_stride: int = 1
     max_frames: int | None = None
+    max_pixels: int | None = MAX_PIXELS
     save_video: bool = False
     threads: int = 1  # onnxruntime intra-op threads per worker
     tracking: TrackingOptions | None = None
@@ -70,9 +76,11 @@ class InputResult:
     """What became of one input; one line of the manifest (with size and mtime added)."""
 
     rel: str
-    status: str  # "done" or "failed" ("skipped" is written by the runner)
+    status: str  # "done", "partial" or "failed" ("skipped" is written by the runner)
     error: str = ""
     frames: int = 0
+    skipped_frames: int = 0  # frames that could not be decoded
+    skipped: list[str] = field(default_factory=list)  # the first NAMED_SKIPS of them
     boxes: int = 0
     seconds: float = 0.0
     closest_vehicle_m: float | None = None
@@ -180,7 +188,7 @@ def process_input(
 
 def _reason(text: str, task: InputTask) -> str:
     """The one-line reason without the input's own path (the manifest names the input)."""
-    for prefix in (task.path, task.rel):
+    for prefix in (printable(task.path), printable(task.rel)):
         if text.startswith(prefix + ": "):
             return text[len(prefix) + 2 :]
         if text.startswith(prefix + "/"):  # a file inside an image folder: keep its name
@@ -234,7 +242,11 @@ def _run(
     )
     detector, method = _stages(options)
     source = open_source(
-        task.path, fps=options.fps, vid_stride=options.vid_stride, max_frames=options.max_frames
+        task.path,
+        fps=options.fps,
+        vid_stride=options.vid_stride,
+        max_frames=options.max_frames,
+        max_pixels=options.max_pixels,
     )
     source.name = task.rel  # the CSV's source column: the same on every machine
     source.stem = Path(task.rel).name if task.rel != "." else "root"
@@ -256,13 +268,27 @@ def _run(
         result.warnings.append(f"cut short: {source_report.cut_short}")
     if result.frames == 0:
         raise MonodistError("no frame decoded")
+    result.skipped_frames = len(source_report.skipped)
+    result.skipped = [_inside(name, task) for name in source_report.skipped[:NAMED_SKIPS]]
     result.closest_vehicle_m = _rounded(stats.closest)
     result.min_ttc_s = _rounded(stats.min_ttc)
     result.collision_warnings = stats.warnings
     _publish(tmp_csv, tmp_video, result)
-    result.status = "failed" if source_report.cut_short else "done"
     if source_report.cut_short:
+        result.status = "failed"
         result.error = f"video ends early ({source_report.cut_short}); its frames are kept"
+    elif result.skipped_frames:
+        result.status = "partial"
+        n = result.skipped_frames
+        result.error = f"{n} frame{'s' * (n != 1)} cannot be decoded; the others are kept"
+    else:
+        result.status = "done"
+
+
+def _inside(name: str, task: InputTask) -> str:
+    """A skipped frame's name relative to its input folder (the manifest names the input)."""
+    prefix = printable(task.path).rstrip("/") + "/"
+    return name[len(prefix) :] if name.startswith(prefix) else name
 
 
 def _rounded(value: float) -> float | None:

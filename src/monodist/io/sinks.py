@@ -27,7 +27,8 @@ from typing import TYPE_CHECKING, Any, TextIO
 import numpy as np
 
 from monodist.detections import Detections
-from monodist.errors import MonodistError
+from monodist.errors import MonodistError, OutputError
+from monodist.names import printable
 from monodist.track.warning import LEVELS
 
 if TYPE_CHECKING:
@@ -117,7 +118,7 @@ def _field(name: str, decimals: int) -> Callable[[FrameResult, int], str]:
 # The leading columns of detections.csv, the same since the first release; later features append
 # theirs after them, so a reader of the old columns keeps working.
 DETECT_COLUMNS: tuple[Column, ...] = (
-    Column("source", lambda r, i: r.source.name),
+    Column("source", lambda r, i: printable(r.source.name)),
     Column("frame", lambda r, i: str(r.frame.index)),
     Column("time_s", lambda r, i: _fmt(3)(r.frame.time_s)),
     Column("class", lambda r, i: r.detections.names[r.detections.class_id[i]]),
@@ -164,7 +165,7 @@ TRACK_COLUMNS: tuple[Column, ...] = (
 # The image file of the frame (images and image folders; empty for video frames): in a folder of
 # stills the frame number alone does not say which file a row belongs to.
 IMAGE_COLUMNS: tuple[Column, ...] = (
-    Column("image", lambda r, i: "" if r.frame.path is None else r.frame.path.name),
+    Column("image", lambda r, i: "" if r.frame.path is None else printable(r.frame.path.name)),
 )
 CSV_COLUMNS: tuple[Column, ...] = DETECT_COLUMNS + TRACK_COLUMNS + IMAGE_COLUMNS
 CSV_HEADER: tuple[str, ...] = tuple(c.name for c in CSV_COLUMNS)
@@ -195,7 +196,7 @@ class CsvSink(Sink):
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = self.path.open("w", newline="", encoding="utf-8")
         except OSError as e:
-            raise MonodistError(f"cannot write: {e.strerror or e}", path=self.path) from None
+            raise OutputError(f"cannot write: {e.strerror or e}", path=self.path) from None
         self._writer = csv.writer(self._file)
         self._writer.writerow([c.name for c in self.columns])
 
@@ -204,18 +205,24 @@ class CsvSink(Sink):
             self._open()
         # All rows of a frame in one call, so a Ctrl-C almost never splits a frame.
         rows = [[c.value(result, i) for c in self.columns] for i in range(len(result.detections))]
-        self._writer.writerows(rows)
+        try:
+            self._writer.writerows(rows)
+            self._pending += 1
+            if self._pending >= self.flush_every:
+                self._file.flush()  # type: ignore[union-attr]
+                self._pending = 0
+        except OSError as e:  # disk full: the frames flushed before are whole
+            raise OutputError(f"cannot write: {e.strerror or e}", path=self.path) from None
         self.rows += len(result.detections)
         self.frames += 1
-        self._pending += 1
-        if self._pending >= self.flush_every:
-            self._file.flush()  # type: ignore[union-attr]
-            self._pending = 0
 
     def close(self) -> None:
         if self._file is not None:
-            self._file.close()
-            self._file = None
+            file, self._file = self._file, None
+            try:
+                file.close()
+            except OSError as e:  # the last rows could not be flushed
+                raise OutputError(f"cannot write: {e.strerror or e}", path=self.path) from None
 
     def outputs(self) -> list[Path]:
         return [self.path] if self.frames else []
@@ -252,9 +259,15 @@ class FrameSink(Sink):
             self._dir.mkdir(parents=True, exist_ok=True)
             self._dirs.append(self._dir)
         path = self._dir / f"{result.frame.index:06d}.jpg"
-        ok = cv2.imwrite(str(path), result.annotated, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
+        # Encoded here and written by Python: cv2.imwrite cannot take every path the OS can.
+        ok, data = cv2.imencode(".jpg", result.annotated, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
         if not ok:
-            raise MonodistError("cannot write annotated frame", path=path)
+            raise MonodistError("cannot encode annotated frame", path=path)
+        try:
+            path.write_bytes(data.tobytes())
+        except OSError as e:
+            reason = e.strerror or e
+            raise OutputError(f"cannot write annotated frame: {reason}", path=path) from None
         self.written += 1
 
     def outputs(self) -> list[Path]:
@@ -327,7 +340,7 @@ class VideoSink(Sink):
             self.root.mkdir(parents=True, exist_ok=True)
             container = av.open(str(path), mode="w", options={"movflags": "+faststart"})
         except (OSError, av.FFmpegError) as e:
-            raise MonodistError(f"cannot write video: {e}", path=path) from None
+            raise OutputError(f"cannot write video: {e}", path=path) from None
         rate = Fraction(self._source.output_fps).limit_denominator(1001)
         stream = container.add_stream(
             "libx264", rate=rate, options={"crf": str(self.crf), "preset": self.preset}
@@ -357,17 +370,23 @@ class VideoSink(Sink):
                 image, 0, eh - self._size[1], 0, ew - self._size[0], cv2.BORDER_CONSTANT
             )
         frame = self.av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="bgr24")
-        for packet in self._stream.encode(frame):
-            self._container.mux(packet)
+        try:
+            for packet in self._stream.encode(frame):
+                self._container.mux(packet)
+        except (OSError, self.av.FFmpegError) as e:
+            raise OutputError(f"cannot write video: {e}", path=self._paths[-1]) from None
 
     def end_source(self) -> None:
         if self._container is not None:
+            container, self._container = self._container, None
             try:
                 for packet in self._stream.encode():  # flush delayed frames
-                    self._container.mux(packet)
+                    container.mux(packet)
+                container.close()
+            except (OSError, self.av.FFmpegError) as e:
+                raise OutputError(f"cannot write video: {e}", path=self._paths[-1]) from None
             finally:
-                self._container.close()
-                self._container = self._stream = None
+                self._stream = None
         self._source = None
 
     def close(self) -> None:

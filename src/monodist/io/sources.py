@@ -9,9 +9,17 @@ time in the original video.
 
 Problems with the input are `MonodistError`s naming the file. Opening a source (`open_source`)
 checks only what is cheap (the path exists, the extension is known, a video opens and has a
-first frame); a damaged image in a sequence is found when it is reached, with every frame before
-it already yielded. A video that ends before its header's frame count keeps the frames that
-decoded and reports `cut_short`.
+first frame). A frame costs only itself: an image of a sequence that cannot be decoded (empty,
+truncated, not an image, above the pixel limit) and a video frame that does not convert are
+skipped with one warning line naming the file (or the video and frame index) and the reason, and
+listed in `FrameSource.skipped`; the source goes on, and frame numbers and times still come from
+the frame's position, so tracking bridges the gap. A sequence none of whose images decodes
+raises. A video that ends before its header's frame count keeps the frames that decoded and
+reports `cut_short`.
+
+Images are refused above `max_pixels` (100 megapixels by default) from their header, before a
+byte is decoded: a 30,000 x 30,000 PNG of under 1 MB would take 2.7 GB to decode. Videos are
+refused the same way from their frame size.
 """
 
 from __future__ import annotations
@@ -29,6 +37,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from monodist.errors import MonodistError
+from monodist.io.imageheader import image_size
+from monodist.names import printable
 
 if TYPE_CHECKING:
     import cv2
@@ -40,6 +50,8 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
 DEFAULT_FPS = 10.0  # KITTI sequences are recorded at 10 Hz
 # A header fps outside this range is taken as broken (0, 1e-6 and 90000 have all been seen).
 _FPS_RANGE = (1.0, 1000.0)
+# Largest image decoded by default: a 12,000 x 8,000 still (96 MP) passes, a 30,000^2 bomb not.
+MAX_PIXELS = 100_000_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,12 +102,23 @@ def to_bgr8(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img[:, :, :3])
 
 
-def read_image(path: Path) -> np.ndarray:
+def check_pixels(width: int, height: int, max_pixels: int | None, path: str | Path) -> None:
+    """MonodistError if a `width` x `height` frame is above `max_pixels` (None: no limit)."""
+    if max_pixels is not None and width * height > max_pixels:
+        raise MonodistError(
+            f"{width}x{height} pixels ({width * height / 1e6:.0f} megapixels) is above the "
+            f"limit of {max_pixels / 1e6:g} megapixels (--max-megapixels)",
+            path=path,
+        )
+
+
+def read_image(path: Path, max_pixels: int | None = MAX_PIXELS) -> np.ndarray:
     """Decode one image file to (H, W, 3) uint8 BGR; MonodistError naming the file otherwise.
 
     Decoded from bytes (`cv2.imdecode`) rather than `cv2.imread`, which logs its own warning on
-    failure and cannot read non-ASCII paths on every platform. A PNG without its closing IEND
-    chunk is reported as truncated before libpng sees (and complains about) it.
+    failure and cannot read non-ASCII paths on every platform. The header's size is checked
+    against `max_pixels` before decoding. A PNG without its closing IEND chunk is reported as
+    truncated before libpng sees (and complains about) it.
     """
     import cv2
 
@@ -105,6 +128,9 @@ def read_image(path: Path) -> np.ndarray:
         raise MonodistError(f"cannot read image: {e.strerror or e}", path=path) from None
     if data.size == 0:
         raise MonodistError("image file is empty", path=path)
+    size = image_size(data)
+    if size is not None:
+        check_pixels(*size, max_pixels, path)
     head = data[:8].tobytes()
     if head.startswith(b"\x89PNG") and b"IEND" not in data[-64:].tobytes():
         raise MonodistError("PNG file is truncated (no IEND chunk)", path=path)
@@ -120,9 +146,11 @@ class FrameSource:
     """Base of all sources: names, rates and the bookkeeping the run summary reports.
 
     name: the path as given. stem: a short name for output files. kind: "image", "images"
-    (folder or glob) or "video". fps: frames per second of the original sequence. After
-    iteration: `frames_read` (frames yielded), `cut_short` (the source ended before it said it
-    would) and `cut_reason`.
+    (folder or glob) or "video". fps: frames per second of the original sequence. max_pixels:
+    the largest frame decoded (None: no limit). After iteration: `frames_read` (frames yielded),
+    `skipped` (the frames that could not be decoded: file paths, or "<video> frame N", as
+    `printable` text),
+    `cut_short` (the source ended before it said it would) and `cut_reason`.
     """
 
     kind = "image"
@@ -134,6 +162,7 @@ class FrameSource:
         fps: float,
         vid_stride: int = 1,
         max_frames: int | None = None,
+        max_pixels: int | None = MAX_PIXELS,
     ) -> None:
         if vid_stride < 1:
             raise MonodistError(f"--vid-stride must be 1 or more, got {vid_stride}")
@@ -144,7 +173,9 @@ class FrameSource:
         self.fps = float(fps)
         self.vid_stride = int(vid_stride)
         self.max_frames = max_frames
+        self.max_pixels = max_pixels
         self.frames_read = 0
+        self.skipped: list[str] = []
         self.cut_short = False
         self.cut_reason = ""
 
@@ -166,6 +197,11 @@ class FrameSource:
         k = -(-n // self.vid_stride)  # ceil: frames 0, s, 2s, ... below n
         return k if self.max_frames is None else min(k, self.max_frames)
 
+    def _skip(self, frame: str, reason: str) -> None:
+        """Record a frame that could not be decoded, with one warning line."""
+        self.skipped.append(printable(frame))
+        _log.warning("%s: %s; frame skipped", self.skipped[-1], reason)
+
     def __iter__(self) -> Iterator[Frame]:
         raise NotImplementedError
 
@@ -178,8 +214,10 @@ class ImageSource(FrameSource):
 
     kind = "image"
 
-    def __init__(self, path: Path, name: str, fps: float = DEFAULT_FPS) -> None:
-        super().__init__(name, path.stem, fps)
+    def __init__(
+        self, path: Path, name: str, fps: float = DEFAULT_FPS, max_pixels: int | None = MAX_PIXELS
+    ) -> None:
+        super().__init__(name, path.stem, fps, max_pixels=max_pixels)
         self.path = path
 
     def expected_frames(self) -> int:
@@ -187,7 +225,7 @@ class ImageSource(FrameSource):
 
     def __iter__(self) -> Iterator[Frame]:
         self.frames_read = 0
-        image = read_image(self.path)
+        image = read_image(self.path, self.max_pixels)  # the only frame: a bad one fails
         self.frames_read = 1
         yield Frame(image, 0, 0.0, self.path)
 
@@ -205,8 +243,9 @@ class ImageSequenceSource(FrameSource):
         fps: float = DEFAULT_FPS,
         vid_stride: int = 1,
         max_frames: int | None = None,
+        max_pixels: int | None = MAX_PIXELS,
     ) -> None:
-        super().__init__(name, stem, fps, vid_stride, max_frames)
+        super().__init__(name, stem, fps, vid_stride, max_frames, max_pixels)
         self.paths = list(paths)
 
     def expected_frames(self) -> int:
@@ -224,13 +263,25 @@ class ImageSequenceSource(FrameSource):
 
     def __iter__(self) -> Iterator[Frame]:
         self.frames_read = 0
+        self.skipped = []
+        first_error = ""
         for index in range(0, len(self.paths), self.vid_stride):
             if self.max_frames is not None and self.frames_read >= self.max_frames:
                 return
             path = self.paths[index]
-            image = read_image(path)
+            try:
+                image = read_image(path, self.max_pixels)
+            except MonodistError as error:
+                self._skip(str(path), error.message)
+                first_error = first_error or f"{printable(path.name)}: {error.message}"
+                continue
             self.frames_read += 1
             yield Frame(image, index, index / self.fps, path)
+        if self.frames_read == 0 and self.skipped:
+            raise MonodistError(
+                f"none of its {len(self.skipped)} images could be decoded ({first_error})",
+                path=self.name,
+            )
 
 
 def _trailing_number(stem: str) -> int | None:
@@ -268,6 +319,7 @@ class VideoSource(FrameSource):
         fallback_fps: float = DEFAULT_FPS,
         vid_stride: int = 1,
         max_frames: int | None = None,
+        max_pixels: int | None = MAX_PIXELS,
     ) -> None:
         self.path = path
         cap = _open_capture(path)
@@ -276,13 +328,16 @@ class VideoSource(FrameSource):
 
             header_fps = cap.get(cv2.CAP_PROP_FPS)
             count = cap.get(cv2.CAP_PROP_FRAME_COUNT)
+            width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+            height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+            check_pixels(width, height, max_pixels, name)  # before the first frame is decoded
             ok, _ = cap.read()
         finally:
             cap.release()
         if not ok:
             raise MonodistError("no frame could be decoded: not a video, or a damaged one", path)
         fps = valid_fps(header_fps, fallback_fps, name)
-        super().__init__(name, path.stem, fps, vid_stride, max_frames)
+        super().__init__(name, path.stem, fps, vid_stride, max_frames, max_pixels)
         # Header frame count; None when the container does not say (<= 0 or not finite).
         self.header_frames = int(count) if math.isfinite(count) and count > 0 else None
 
@@ -291,6 +346,7 @@ class VideoSource(FrameSource):
 
     def __iter__(self) -> Iterator[Frame]:
         self.frames_read = 0
+        self.skipped = []
         self.cut_short = False
         cap = _open_capture(self.path)
         decoded = 0  # frames the decoder delivered, skipped ones included
@@ -309,8 +365,9 @@ class VideoSource(FrameSource):
                 if not wanted:
                     continue
                 ok, image = cap.retrieve()
-                if not ok or image is None:
-                    break
+                if not ok or image is None:  # demuxed but not convertible: this frame only
+                    self._skip(f"{self.name} frame {index}", "cannot be decoded")
+                    continue
                 self.frames_read += 1
                 yield Frame(to_bgr8(image), index, index / self.fps, None)
         finally:
@@ -364,11 +421,13 @@ def open_source(
     fps: float = DEFAULT_FPS,
     vid_stride: int = 1,
     max_frames: int | None = None,
+    max_pixels: int | None = MAX_PIXELS,
 ) -> FrameSource:
     """The source for one command-line argument: an image, a folder, a glob or a video.
 
     fps: the rate of image sequences, and the fallback for videos whose header has none.
     vid_stride: keep every N-th frame. max_frames: stop each source after this many frames.
+    max_pixels: refuse larger frames (None: no limit).
     Raises MonodistError (naming the path) for a missing path, an unknown extension, a folder
     or glob without images, or a video that does not open.
     """
@@ -378,8 +437,10 @@ def open_source(
         raise MonodistError(f"--vid-stride must be 1 or more, got {vid_stride}")
     if max_frames is not None and max_frames < 1:
         raise MonodistError(f"--max-frames must be 1 or more, got {max_frames}")
+    if max_pixels is not None and max_pixels < 1:
+        raise MonodistError(f"--max-megapixels must be above 0, got {max_pixels / 1e6:g}")
     name = str(spec)
-    options = {"vid_stride": vid_stride, "max_frames": max_frames}
+    options = {"vid_stride": vid_stride, "max_frames": max_frames, "max_pixels": max_pixels}
     path = Path(spec).expanduser()
     if not path.exists() and glob.has_magic(name):
         files = _image_files([Path(p) for p in glob.glob(str(path), recursive=True)])
@@ -398,7 +459,7 @@ def open_source(
         return ImageSequenceSource(files, name, stem, fps=fps, **options)
     suffix = path.suffix.lower()
     if suffix in IMAGE_SUFFIXES:
-        return ImageSource(path, name, fps=fps)
+        return ImageSource(path, name, fps=fps, max_pixels=max_pixels)
     if suffix in VIDEO_SUFFIXES:
         if path.stat().st_size == 0:
             raise MonodistError("video file is empty", path=name)
