@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import os
 import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -23,9 +25,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from monodist.batch.discover import discover, find_calibration
-from monodist.batch.manifest import ManifestWriter, read_manifest
+from monodist.batch.discover import Discovery, discover, find_calibration
+from monodist.batch.manifest import ManifestWriter, read_manifest, write_summary
 from monodist.cli import app
+from monodist.errors import MonodistError
 from monodist.io.sinks import CSV_HEADER
 from test_pipeline import KITTI_CALIB, KITTI_PNG, small_frame, write_fake_model, write_video
 
@@ -371,3 +374,178 @@ def test_summary_counts_warning_onsets_and_the_lowest_ttc() -> None:
     assert stats.warnings == 2
     assert stats.min_ttc == pytest.approx(1.7)  # the out-of-path 0.5 s does not count
     assert stats.closest == 8.0
+
+
+# ---------------------------------------------------------------------------------------------
+# hostile archives: link loops, links out of the root, unreadable folders, odd names
+
+
+def discover_within(root: Path, seconds: float = 60.0) -> Discovery:
+    """discover(root) in a thread, so that a walk that never ends fails the test, not hangs it."""
+    result: dict[str, Discovery] = {}
+    walker = threading.Thread(target=lambda: result.update(found=discover(root)), daemon=True)
+    walker.start()
+    walker.join(seconds)
+    assert not walker.is_alive(), "discover did not finish: it followed a link loop"
+    return result["found"]
+
+
+def test_symbolic_links_are_not_followed(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    root = tmp_path / "archive"
+    image_folder(root / "cam_a" / "seq", 2)
+    shutil.copy(KITTI_CALIB, root / "cam_a" / "calib.txt")
+    outside = tmp_path / "outside"
+    write_video(image_folder(outside, 1) / "x.mp4", 2)
+    (root / "cam_a" / "loop").symlink_to(root)  # a loop back to the root
+    (root / "cam_a" / "seq" / "up").symlink_to("..")  # a loop to the parent
+    (root / "cam_a" / "self").symlink_to("self")  # a link to itself (ELOOP)
+    (root / "elsewhere").symlink_to(outside)  # out of the root
+    (root / "cam_a" / "clip.mp4").symlink_to(outside / "x.mp4")  # a video out of the root
+    (root / "broken.mp4").symlink_to(tmp_path / "missing.mp4")
+    (root / "links_only").mkdir()
+    (root / "links_only" / "seq").symlink_to(root / "cam_a" / "seq")  # an input twice
+    (root / "cam_b").mkdir()
+    write_video(root / "cam_b" / "d.mp4", 2)
+    (root / "cam_b" / "calib.txt").symlink_to(root / "cam_a" / "calib.txt")  # one shared file
+    with caplog.at_level(logging.WARNING, logger="monodist.batch.discover"):
+        found = discover_within(root)
+    assert [(i.rel, i.kind) for i in found.inputs] == [
+        ("cam_a/seq", "images"),
+        ("cam_b/d.mp4", "video"),
+    ]  # nothing from outside, nothing twice; a folder of links is not an empty input
+    assert len(found.inputs[0].files) == 2
+    assert (found.symlinks, found.calib_files) == (7, 2)
+    assert found.inputs[1].calib == (root / "cam_b").resolve() / "calib.txt"  # links may
+    assert "7 symbolic links (not followed)" in found.line()
+    [record] = caplog.records
+    assert "skipped 7 symbolic links (batch does not follow links" in record.getMessage()
+
+
+def test_the_root_itself_may_be_a_link(tmp_path: Path) -> None:
+    real = archive(tmp_path / "archive")
+    link = tmp_path / "link"
+    link.symlink_to(real)
+    found = discover_within(link)
+    assert [i.rel for i in found.inputs] == [i.rel for i in discover(real).inputs]
+    assert found.symlinks == 0
+    assert found.inputs[0].calib == (real / "cam_a" / "calib.txt").resolve()
+
+
+def _unreadable_archive(root: Path) -> Path:
+    for cam in ("a", "b", "c"):
+        (root / f"cam_{cam}").mkdir(parents=True)
+        write_video(root / f"cam_{cam}" / f"{cam}.mp4", 2)
+    return root / "cam_b"
+
+
+def _check_unreadable(found: Discovery, caplog: pytest.LogCaptureFixture) -> None:
+    assert [i.rel for i in found.inputs] == ["cam_a/a.mp4", "cam_c/c.mp4"]  # the rest goes on
+    assert found.unreadable == [("cam_b", "Permission denied")]
+    assert "; 1 unreadable folder (cam_b: Permission denied)" in found.line()
+    assert any("cam_b: cannot read this folder" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root reads any folder")
+def test_an_unreadable_folder_is_reported_not_fatal(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    locked = _unreadable_archive(tmp_path / "archive")
+    locked.chmod(0)
+    try:
+        with caplog.at_level(logging.WARNING, logger="monodist.batch.discover"):
+            found = discover_within(tmp_path / "archive")
+    finally:
+        locked.chmod(0o755)
+    _check_unreadable(found, caplog)
+
+
+def test_an_unreadable_folder_is_reported_not_fatal_even_as_root(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Root reads a chmod 000 folder, so the listing is made to fail as it would for a user."""
+    locked = _unreadable_archive(tmp_path / "archive")
+    real_scandir = os.scandir
+
+    def scandir(path: str | os.PathLike[str]) -> object:
+        if Path(path) == locked:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_scandir(path)
+
+    monkeypatch.setattr("monodist.batch.discover.os.scandir", scandir)
+    with caplog.at_level(logging.WARNING, logger="monodist.batch.discover"):
+        found = discover_within(tmp_path / "archive")
+    _check_unreadable(found, caplog)
+    locked = tmp_path / "archive"  # an unreadable root is the one fatal case
+    with pytest.raises(
+        MonodistError, match=r"cannot read the archive folder \(Permission denied\)"
+    ):
+        discover(locked)
+
+
+def test_names_that_are_not_utf8_are_walked_and_summarised(tmp_path: Path) -> None:
+    root = tmp_path / "archive"
+    (root / "cam").mkdir(parents=True)
+    write_video(root / "cam" / "a.mp4", 2)
+    odd = os.fsdecode(b"caf\xe9.mp4")  # a lone surrogate stands for the byte 0xE9
+    os.rename(root / "cam" / "a.mp4", root / "cam" / odd)
+    [item] = discover_within(root).inputs
+    assert item.rel == f"cam/{odd}" and item.kind == "video"
+    entry = {"path": item.rel, "status": "failed", "error": f"{odd}: cannot open video"}
+    summary = write_summary(tmp_path, [entry]).read_text(encoding="utf-8")
+    assert "caf\\udce9.mp4" in summary
+
+
+@pytest.mark.parametrize(
+    ("line", "reason"),
+    [
+        ('{"path": "a"}', "status is not one of done, partial, failed, skipped"),
+        ('{"path": "a", "status": "finished"}', "status is not one of"),
+        ('{"path": 3, "status": "done"}', "no path"),
+        ('["a", "done"]', "not a JSON object"),
+        ('{"path": "a", "status": "done", "seconds": "fast"}', "seconds should be number"),
+        ('{"path": "a", "status": "done", "seconds": NaN}', "seconds should be number"),
+        ('{"path": "a", "status": "done", "frames": true}', "frames should be int"),
+        ('{"path": "a", "status": "done", "size": 1e300}', "size should be int or null"),
+        ('{"path": "a", "status": "done", "warnings": "x"}', "warnings should be list[str]"),
+        ('{"path": "a", "status": "done", "frames": ' + "9" * 5000 + "}", "not JSON"),
+        ('{"path": "\\ud800", "status": "done"}', "a lone surrogate in its text"),
+        ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
+    ],
+)
+def test_manifest_lines_are_checked(tmp_path: Path, line: str, reason: str) -> None:
+    """--resume trusts the entries it reads (a skipped input's line goes into the summary), so
+    a line that is not what the runner writes is an error naming the line."""
+    (tmp_path / "manifest.jsonl").write_text(f'{line}\n{{"path": "b", "status": "done"}}\n')
+    with pytest.raises(MonodistError) as info:
+        read_manifest(tmp_path)
+    assert str(info.value).startswith(
+        f"{tmp_path / 'manifest.jsonl'}: line 1 is not a manifest entry ({reason}"
+    )
+
+
+def test_manifest_lines_end_at_newlines_only(tmp_path: Path) -> None:
+    odd = "cam/a\u2028b\x85c.mp4"  # str.splitlines would cut the line at both
+    good = {"path": odd, "status": "partial", "skipped_frames": 1, "skipped": ["x.png"]}
+    (tmp_path / "manifest.jsonl").write_text(json.dumps(good, ensure_ascii=False) + "\n")
+    assert read_manifest(tmp_path) == {odd: good}
+    write_summary(tmp_path, read_manifest(tmp_path).values())
+
+
+def test_calibration_lookup_survives_a_folder_that_cannot_be_searched(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A folder with r but not x: it lists, but stat inside fails (PermissionError, not False)."""
+    root = tmp_path / "archive"
+    (root / "cam").mkdir(parents=True)
+    write_video(root / "cam" / "a.mp4", 2)
+    shutil.copy(KITTI_CALIB, root / "calib.txt")
+    real_is_file = Path.is_file
+
+    def is_file(self: Path) -> bool:
+        if self.parent.name == "cam":
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_is_file(self)
+
+    monkeypatch.setattr(Path, "is_file", is_file)
+    [item] = discover(root).inputs
+    assert item.calib == root.resolve() / "calib.txt"

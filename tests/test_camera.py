@@ -10,6 +10,7 @@ import json
 import logging
 import math
 import shutil
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -17,7 +18,18 @@ import cv2
 import numpy as np
 import pytest
 
-from monodist.camera import CalibrationSource, Intrinsics, Undistorter, load_calib
+from monodist.camera import (
+    HFOV_RANGE_DEG,
+    MAX_DIST_COEFF,
+    MAX_FOCAL_PX,
+    MAX_PIXELS,
+    MIN_FOCAL_PX,
+    CalibrationSource,
+    Intrinsics,
+    IntrinsicsError,
+    Undistorter,
+    load_calib,
+)
 from monodist.errors import MonodistError
 
 DATA = Path(__file__).parent / "data" / "calib"
@@ -187,6 +199,7 @@ def test_format_is_detected_by_content_not_extension(tmp_path: Path) -> None:
 # Bad inputs: one MonodistError naming the file, one line
 
 
+K9 = "700, 0, 640, 0, 700, 360, 0, 0, 1"  # a plausible 3x3 camera matrix, row-major
 BAD_FILES = {
     "empty": ("   \n\n", "empty"),
     "missing_camera": (_p_line("P0", 700, 700, 600, 170) + "\nR0_rect: 1 0 0 0 1 0 0 0 1\n", "P0"),
@@ -217,6 +230,36 @@ BAD_FILES = {
         "3x4",
     ),
     "bad_image_size": ('{"K": [700, 0, 640, 0, 700, 360, 0, 0, 1], "image_size": [0, 5]}', "size"),
+    # Hostile input: absurd but finite numbers, numbers too long for a float or not written as
+    # numbers are, duplicated keys (which value holds?), deep nesting.
+    "absurd_focal": ("P2: 1e9 0 609.5 0 0 1e9 172.8 0 0 0 1 0\n", "fx=1e+09 px is implausible"),
+    "sub_pixel_focal": ('{"fx": 0.5, "fy": 0.5, "cx": 2, "cy": 2}', "fx=0.5 px is implausible"),
+    "absurd_principal_point": ("700 0 5e6 0 700 360 0 0 1\n", "principal point"),
+    "absurd_distortion": (f'{{"K": [{K9}], "D": [1e9, 0, 0, 0]}}', "+-1e+06"),
+    "tiny_scale_overflows": ("700 0 600 0 0 700 170 0 0 0 1e-320 0\n", "must be finite"),
+    "json_huge_integer": (f'{{"K": [{"9" * 400}, {K9[2:]}]}}', "non-finite"),
+    "json_5000_digits": (f'{{"K": [{"9" * 5000}, {K9[2:]}]}}', "invalid JSON"),
+    "json_nested_deep": ('{"K": ' + "[" * 100_000 + "]" * 100_000 + "}", "invalid JSON"),
+    "json_duplicate_key": (f'{{"K": [{K9}],\n "K": [{K9}]}}', "'K' appears twice"),
+    "json_aliases_differ": (
+        f'{{"K": [{K9}], "camera_matrix": [1, 0, 0, 0, 1, 0, 0, 0, 1]}}',
+        "both camera_matrix and K are given, with different values",
+    ),
+    "yaml_duplicate_key": (
+        "%YAML:1.0\n---\nfx: 700\nfy: 700\ncx: 6\ncy: 3\nfx: 7\n",
+        "'fx' appears twice",
+    ),
+    "kitti_duplicate_key": (
+        _p_line("P2", 700, 700, 6, 3) + "\n" + _p_line("P2", 7, 7, 6, 3),
+        "P2 appears 2",
+    ),
+    "underscore_number": ("P2: 7_21.5 0 609.5 0 0 721.5 172.8 0 0 0 1 0\n", "value '7_21.5'"),
+    "arabic_digits": ("P2: \u0667\u0662\u0661 0 609.5 0 0 721.5 172.8 0 0 0 1 0\n", "non-numeric"),
+    "absurd_rows_cols": (
+        f'{{"K": {{"rows": 1e308, "cols": 1e308, "data": [{K9}]}}}}',
+        "rows/cols must be integers",
+    ),
+    "huge_image_size": (f'{{"K": [{K9}], "image_size": [1e300, 5]}}', "from 1 to 1,000,000"),
 }
 
 
@@ -231,6 +274,27 @@ def test_bad_file_raises_naming_the_file(tmp_path: Path, name: str) -> None:
     assert message.startswith(str(path))
     assert fragment in message
     assert "\n" not in message
+
+
+def test_long_or_multiline_content_is_shortened_in_the_message(tmp_path: Path) -> None:
+    keys = {f"key{i}\nwith a newline" + "x" * 500: i for i in range(50)}
+    with pytest.raises(MonodistError, match="no camera matrix") as info:
+        load_calib(_write(tmp_path, json.dumps(keys), "keys.json"))
+    assert "\n" not in str(info.value) and len(str(info.value)) < 600
+    assert "and 42 more" in str(info.value)
+    huge = "P2: " + "7" * 3000 + " 0 609.5 0 0 721.5 172.8 0 0 0 1 0\n"
+    with pytest.raises(MonodistError, match=r"non-finite value \(7{30}") as info:
+        load_calib(_write(tmp_path, huge))
+    assert len(str(info.value)) < 300
+
+
+def test_a_huge_token_is_refused_in_linear_time(tmp_path: Path) -> None:
+    """A number pattern that backtracks takes minutes on 200,000 digits and a letter."""
+    path = _write(tmp_path, "P2: " + "9" * 200_000 + "x 0 609.5 0 0 721.5 172.8 0 0 0 1 0\n")
+    start = time.perf_counter()
+    with pytest.raises(MonodistError, match="non-numeric value '99999"):
+        load_calib(path)
+    assert time.perf_counter() - start < 5
 
 
 def test_binary_file_is_not_a_calibration(tmp_path: Path) -> None:
@@ -262,6 +326,45 @@ def test_intrinsics_validation() -> None:
             Intrinsics(**{"fx": 700.0, "fy": 700.0, "cx": 640.0, "cy": 360.0, **bad})
     with pytest.raises(ValueError, match="coefficients"):
         Intrinsics(700, 700, 640, 360, dist_coeffs=(0.1, 0.2))
+
+
+@pytest.mark.parametrize(
+    ("fields", "fragment"),
+    [
+        ({"fx": 0.999}, "fx=0.999 px is implausible: expected 1 to 1,000,000 px"),
+        ({"fy": 1.5e6}, "fy=1.5e+06 px is implausible"),
+        ({"cx": -2e6}, "principal point (-2e+06, 360) is implausible"),
+        ({"cy": math.inf}, "must be finite"),
+        ({"dist_coeffs": (0.1, math.nan, 0, 0)}, "distortion coefficients must be finite"),
+        ({"dist_coeffs": (0.1, 2e6, 0, 0)}, "implausible (beyond +-1e+06)"),
+        ({"image_size": (0, 720)}, "image size must be two integers from 1 to 1,000,000"),
+        ({"image_size": (1280, 2_000_000)}, "image size"),
+        ({"image_size": (1280.5, 720)}, "image size"),
+        ({"fx": "abc"}, "intrinsics must be numbers"),
+    ],
+)
+def test_intrinsics_refuses_implausible_values(fields: dict, fragment: str) -> None:
+    """A MonodistError (what users see) that is also a ValueError, prefixed by the source."""
+    values = {"fx": 700.0, "fy": 700.0, "cx": 640.0, "cy": 360.0, "source": "cam.json:K"}
+    with pytest.raises(IntrinsicsError) as info:
+        Intrinsics(**{**values, **fields})
+    assert isinstance(info.value, MonodistError) and isinstance(info.value, ValueError)
+    assert str(info.value).startswith("cam.json:K: ")
+    assert fragment in str(info.value)
+
+
+def test_intrinsics_bounds_are_inclusive() -> None:
+    edge = Intrinsics(MIN_FOCAL_PX, MAX_FOCAL_PX, -MAX_PIXELS, MAX_PIXELS, (1, MAX_PIXELS))
+    assert (edge.fx, edge.fy, edge.image_size) == (1.0, 1e6, (1, 1_000_000))
+    assert Intrinsics(700, 700, 640, 360, dist_coeffs=(MAX_DIST_COEFF, 0, 0, 0)).has_distortion
+
+
+def test_rescaling_to_a_tiny_frame_is_a_clear_error() -> None:
+    intr = Intrinsics(600.0, 600.0, 639.5, 359.5, image_size=(1280, 720), source="a.json:K")
+    with pytest.raises(IntrinsicsError, match=r"^a\.json:K: rescaled from 1280x720 to 2x1, "):
+        intr.scaled_to(2, 1)
+    with pytest.raises(MonodistError, match="rescaled"):
+        CalibrationSource.fixed(intr).for_frame(None, 2, 1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -313,6 +416,36 @@ def test_from_hfov() -> None:
     for bad in (0.0, 180.0, -5.0, math.nan):
         with pytest.raises(ValueError):
             Intrinsics.from_hfov(bad, 800, 450)
+
+
+def test_hfov_is_held_to_a_pinhole_range() -> None:
+    """179.9 degrees once gave fx = 0.5 px and infinite distances: now it is refused, naming
+    the range, from the API and the CLI alike."""
+    lo, hi = HFOV_RANGE_DEG
+    assert (lo, hi) == (1.0, 170.0)
+    assert Intrinsics.from_hfov(lo, 1280, 720).fx == pytest.approx(
+        640 / math.tan(math.radians(0.5))
+    )
+    assert Intrinsics.from_hfov(hi, 1280, 720).fx == pytest.approx(640 / math.tan(math.radians(85)))
+    for bad in (179.9, 170.01, 0.99, 0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(IntrinsicsError, match="between 1 and 170 degrees"):
+            Intrinsics.from_hfov(bad, 1280, 720)
+        with pytest.raises(MonodistError, match=r"^--hfov must be between 1 and 170 degrees"):
+            CalibrationSource.from_options(hfov=bad)
+    with pytest.raises(MonodistError, match="fisheye"):
+        CalibrationSource.from_options(hfov=179.9)
+
+
+def test_hfov_at_the_edges_gives_finite_distances() -> None:
+    """The pinhole rule Z = fy * H / h stays finite and warning-free at both ends of the range."""
+    import warnings
+
+    for hfov in HFOV_RANGE_DEG:
+        intr = CalibrationSource.from_options(hfov=hfov).for_frame(None, 1280, 720)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            depth = np.float64(intr.fy) * 1.5 / np.array([1.0, 40.0, 720.0])
+        assert np.isfinite(depth).all() and (depth > 0).all()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -389,7 +522,10 @@ def test_source_option_errors(tmp_path: Path) -> None:
         ({"fy": 700.0}, "need --fx"),
         ({"fx": -3.0}, "--fx must be a positive"),
         ({"fx": 700.0, "cx": 600.0}, "--cx and --cy together"),
-        ({"hfov": 200.0}, "between 0 and 180"),
+        ({"hfov": 200.0}, "between 1 and 170"),
+        ({"fx": 0.5}, "--fx must be a positive focal length in pixels, from 1 to 1,000,000"),
+        ({"fx": 700.0, "fy": 2e6}, "--fy must be a positive focal length"),
+        ({"fx": 700.0, "cx": 5e6, "cy": 1.0}, r"--cx must be within \+-1,000,000 px"),
         ({"calib": tmp_path / "none.txt"}, "not found"),
         ({"calib": tmp_path, "camera": "left"}, "unknown camera"),
     ]

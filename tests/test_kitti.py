@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -123,3 +124,101 @@ def test_box_outside_image_means_label_and_image_disagree(tmp_path: Path) -> Non
     with pytest.raises(MonodistError, match=r"000001\.txt: .*outside its 1242x375 image 000001"):
         kitti.check_boxes_inside(objects, (1242, 375), label, tmp_path / "000001.png")
     kitti.check_boxes_inside(objects, (1402, 375), label, tmp_path / "000001.png")  # 2 px: ok
+
+
+# ---------------------------------------------------------------------------------------------
+# Hostile label files: one MonodistError naming the file, the line and the field
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "fragment"),
+    [
+        (" 1.85 ", " nan ", r"field 4 \(alpha\) is nan: labels hold finite numbers"),
+        (" 58.49 ", " -inf ", r"field 14 \(z\) is -inf"),
+        (" 58.49 ", " 1e308 ", r"field 14 \(z\) is '1e308', beyond \+-1e\+06"),
+        (" 387.63 ", " 3_87.63 ", r"field 5 \(x1\) is not a number: '3_87.63'"),
+        (" 387.63 ", " \u0663\u0668\u0667 ", r"field 5 \(x1\) is not a number"),
+        (" 0 1.85 ", " 1.5 1.85 ", r"field 3 \(occluded\) must be an integer, got '1.5'"),
+        (" 1.85 ", " " + "9" * 5000 + " ", r"field 4 \(alpha\) is '9+\.\.\.', beyond"),
+    ],
+)
+def test_hostile_numbers_are_refused(tmp_path: Path, old: str, new: str, fragment: str) -> None:
+    path = tmp_path / "000003.txt"
+    path.write_text(f"{LINE}\n{LINE.replace(old, new)}\n")
+    with pytest.raises(MonodistError, match=rf"000003\.txt: line 2: {fragment}") as info:
+        kitti.read_labels(path)
+    assert info.value.path == str(path) and len(str(info.value)) < 300
+
+
+def test_a_huge_token_is_refused_in_linear_time(tmp_path: Path) -> None:
+    path = tmp_path / "000005.txt"
+    path.write_text(LINE.replace(" 1.85 ", " 1." + "9" * 200_000 + "x ") + "\n")
+    start = time.perf_counter()
+    with pytest.raises(MonodistError, match=r"field 4 \(alpha\) is not a number"):
+        kitti.read_labels(path)
+    assert time.perf_counter() - start < 5
+
+
+def test_byte_order_mark_does_not_rename_the_first_class(tmp_path: Path) -> None:
+    path = tmp_path / "000004.txt"
+    path.write_bytes(b"\xef\xbb\xbf" + (LINE + "\n").encode())
+    assert [o.type for o in kitti.read_labels(path)] == ["Car"]
+    path.write_bytes(b"\xff\xfe" + LINE.encode("utf-16-le"))
+    with pytest.raises(MonodistError, match="not UTF-8 text"):
+        kitti.read_labels(path)
+
+
+def _tracking(tmp_path: Path, text: str) -> Path:
+    """A KITTI tracking folder of one sequence whose label file holds `text`."""
+    (tmp_path / "label_02").mkdir()
+    (tmp_path / "calib").mkdir()
+    shutil.copy(Path(__file__).parent / "data" / "kitti_tracking" / "calib" / "0006.txt",
+                tmp_path / "calib" / "0006.txt")  # fmt: skip
+    (tmp_path / "label_02" / "0006.txt").write_text(text)
+    return tmp_path / "label_02" / "0006.txt"
+
+
+@pytest.mark.parametrize(
+    ("frame", "track", "fragment"),
+    [
+        ("100000", "1", r"frame '100000' is outside 0\.\.99999"),
+        ("-1", "1", "frame '-1' is outside"),
+        ("4", "-2", r"track_id '-2' is outside -1\.\.2147483647"),
+        ("4", str(2**40), "track_id '1099511627776' is outside"),
+        ("1_0", "1", "frame must be an integer, got '1_0'"),
+        ("4", "x", "track_id must be an integer, got 'x'"),
+        ("9" * 5000, "1", r"frame '9+\.\.\.' is outside"),
+    ],
+)
+def test_tracking_frame_and_track_id_are_bounded(
+    tmp_path: Path, frame: str, track: str, fragment: str
+) -> None:
+    """A frame number of 10**12 made the tracking reader build range(10**12) (out of memory)."""
+    label = _tracking(tmp_path, f"0 1 {LINE}\n{frame} {track} {LINE}\n")
+    with pytest.raises(MonodistError, match=rf"0006\.txt: line 2: {fragment}"):
+        kitti.read_tracking_labels(label)
+    with pytest.raises(MonodistError, match="line 2"):
+        kitti.labelled_frames(tmp_path)
+
+
+def test_tracking_frames_at_the_bounds(tmp_path: Path) -> None:
+    label = _tracking(tmp_path, f"0 -1 {LINE}\n99999 {2**31 - 1} {LINE}\n")
+    frames = kitti.read_tracking_labels(label)
+    assert sorted(frames) == [0, kitti.MAX_TRACKING_FRAME]
+    assert [t for t, _ in frames[kitti.MAX_TRACKING_FRAME]] == [kitti.MAX_TRACK_ID]
+
+
+def test_empty_tracking_labels_say_so(tmp_path: Path) -> None:
+    _tracking(tmp_path, "\n")
+    with pytest.raises(MonodistError, match=r"label_02: its label files hold no frames"):
+        kitti.labelled_frames(tmp_path)
+
+
+def test_tracking_images_with_odd_digit_names_are_not_frames(tmp_path: Path) -> None:
+    _tracking(tmp_path, f"0 1 {LINE}\n")
+    images = tmp_path / "image_02" / "0006"
+    images.mkdir(parents=True)
+    for name in ("000000.png", "000001.png", "\u00b2.png", "\u0661\u0662.png"):
+        (images / name).write_bytes(b"")
+    keys = [f.key for f in kitti.labelled_frames(tmp_path)]
+    assert keys == ["0006/000000", "0006/000001"]

@@ -35,6 +35,25 @@ _log = logging.getLogger(__name__)
 # [, tx, ty]]]]).
 _DIST_LENGTHS = (4, 5, 8, 12, 14)
 
+# Plausible pinhole numbers. A value outside is a broken or mistyped calibration (wrong units, a
+# matrix scaled by 1e6, a corrupt file), and passing it on gives absurd or infinite distances and
+# numpy overflow warnings far from the cause, so it is refused where it enters.
+MIN_FOCAL_PX = 1.0  # fx = 1 px: a 1000 px wide image would span +-89.9 degrees; no pinhole does
+MAX_FOCAL_PX = 1e6  # fx = 1e6 px: a 4000 px wide image spans 0.23 degrees (a telescope)
+MAX_PIXELS = 1_000_000  # bound on |cx|, |cy| and on an image side, in pixels
+MAX_DIST_COEFF = 1e6  # bound on |coefficient|; real lenses stay within about +-1e3
+# --hfov: a pinhole image cannot hold 180 degrees (fx -> 0 there); fisheye views need a fisheye
+# calibration, which monodist does not model. 1 degree already gives fx > 1e5 px on a 4K frame.
+HFOV_RANGE_DEG = (1.0, 170.0)
+
+
+class IntrinsicsError(MonodistError, ValueError):
+    """Implausible or malformed intrinsics.
+
+    A MonodistError, so whatever builds intrinsics (a file, a flag, a rescale to a tiny frame)
+    gives the user one line, and a ValueError, for code that builds Intrinsics from numbers.
+    """
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -44,6 +63,11 @@ class Intrinsics:
     object calib), in which case they are taken to belong to whatever frame they are used with.
     dist_coeffs: OpenCV order (k1, k2, p1, p2[, k3, ...]); empty means no distortion.
     source: where the numbers came from, e.g. "000001.txt:P2", for messages and logs.
+
+    Construction checks that the numbers are finite and plausible, and raises IntrinsicsError
+    (prefixed by `source`) otherwise: MIN_FOCAL_PX <= fx, fy <= MAX_FOCAL_PX (1 px to 1e6 px),
+    |cx|, |cy| <= MAX_PIXELS (1e6 px), image sides 1 to MAX_PIXELS, and 4, 5, 8, 12 or 14 finite
+    distortion coefficients of magnitude up to MAX_DIST_COEFF (1e6).
     """
 
     fx: float
@@ -57,25 +81,22 @@ class Intrinsics:
     def __post_init__(self) -> None:
         # Coerce numpy scalars to plain floats/ints so instances compare and hash by value.
         set_ = object.__setattr__
-        for name in ("fx", "fy", "cx", "cy"):
-            set_(self, name, float(getattr(self, name)))
-        if not all(math.isfinite(v) for v in (self.fx, self.fy, self.cx, self.cy)):
-            raise ValueError(
-                f"intrinsics must be finite, got fx={self.fx}, fy={self.fy}, "
-                f"cx={self.cx}, cy={self.cy}"
-            )
-        if self.fx <= 0 or self.fy <= 0:
-            raise ValueError(f"focal lengths must be positive, got fx={self.fx:g}, fy={self.fy:g}")
-        if self.image_size is not None:
-            set_(self, "image_size", _image_size(self.image_size))
-        dist = tuple(float(v) for v in self.dist_coeffs)
-        if dist and len(dist) not in _DIST_LENGTHS:
-            raise ValueError(
-                f"distortion needs 4, 5, 8, 12 or 14 coefficients (OpenCV order), got {len(dist)}"
-            )
-        if not all(math.isfinite(v) for v in dist):
-            raise ValueError(f"distortion coefficients must be finite, got {dist}")
+        try:
+            for name in ("fx", "fy", "cx", "cy"):
+                set_(self, name, float(getattr(self, name)))
+            dist = tuple(float(v) for v in self.dist_coeffs)
+            if self.image_size is not None:
+                set_(self, "image_size", _image_size(self.image_size))
+        except IntrinsicsError as e:
+            raise IntrinsicsError(e.message, path=self.source or None) from None
+        except (TypeError, ValueError, OverflowError) as e:
+            raise IntrinsicsError(
+                f"intrinsics must be numbers ({e})", self.source or None
+            ) from None
         set_(self, "dist_coeffs", dist)
+        problem = _pinhole_problem(self.fx, self.fy, self.cx, self.cy) or _dist_problem(dist)
+        if problem:
+            raise IntrinsicsError(problem, path=self.source or None)
 
     @property
     def K(self) -> np.ndarray:
@@ -102,26 +123,32 @@ class Intrinsics:
             return self
         sx = size[0] / self.image_size[0]
         sy = size[1] / self.image_size[1]
-        return replace(
-            self,
-            fx=self.fx * sx,
-            fy=self.fy * sy,
-            cx=(self.cx + 0.5) * sx - 0.5,
-            cy=(self.cy + 0.5) * sy - 0.5,
-            image_size=size,
-        )
+        try:
+            return replace(
+                self,
+                fx=self.fx * sx,
+                fy=self.fy * sy,
+                cx=(self.cx + 0.5) * sx - 0.5,
+                cy=(self.cy + 0.5) * sy - 0.5,
+                image_size=size,
+            )
+        except IntrinsicsError as e:  # e.g. a 4K calibration on a 2-pixel frame
+            w0, h0 = self.image_size
+            message = f"rescaled from {w0}x{h0} to {size[0]}x{size[1]}, {e.message}"
+            raise IntrinsicsError(message, path=e.path) from None
 
     @classmethod
     def from_hfov(cls, hfov_deg: float, width: int, height: int) -> Intrinsics:
         """Intrinsics of an ideal camera whose image `width` spans `hfov_deg` degrees.
 
         fx = (width / 2) / tan(hfov / 2), square pixels (fy = fx), principal point at the image
-        centre ((width - 1) / 2, (height - 1) / 2), no distortion.
+        centre ((width - 1) / 2, (height - 1) / 2), no distortion. `hfov_deg` must lie in
+        HFOV_RANGE_DEG (1 to 170 degrees): near 180 the focal length goes to zero and distances
+        to infinity, and such wide views are fisheye images, which a pinhole cannot describe.
         """
-        if not (math.isfinite(hfov_deg) and 0.0 < hfov_deg < 180.0):
-            raise ValueError(
-                f"horizontal field of view must be in (0, 180) degrees, got {hfov_deg}"
-            )
+        problem = _hfov_problem(hfov_deg)
+        if problem:
+            raise IntrinsicsError(f"horizontal field of view {problem}")
         w, h = _image_size((width, height))
         f = (w / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
         return cls(
@@ -134,16 +161,64 @@ class Intrinsics:
         )
 
 
+def _hfov_problem(hfov_deg: float) -> str | None:
+    """What is wrong with a horizontal field of view, or None (the same text for API and CLI)."""
+    lo, hi = HFOV_RANGE_DEG
+    if math.isfinite(hfov_deg) and lo <= hfov_deg <= hi:
+        return None
+    return (
+        f"must be between {lo:g} and {hi:g} degrees (a pinhole camera; wider lenses are fisheye "
+        f"and need a calibration file), got {hfov_deg:g}"
+    )
+
+
+def _pinhole_problem(fx: float, fy: float, cx: float, cy: float) -> str | None:
+    """Why fx, fy, cx, cy cannot be a real camera's, or None when they can."""
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)):
+        return f"intrinsics must be finite, got fx={fx:g}, fy={fy:g}, cx={cx:g}, cy={cy:g}"
+    if fx <= 0 or fy <= 0:
+        return f"focal lengths must be positive, got fx={fx:g}, fy={fy:g}"
+    for name, f in (("fx", fx), ("fy", fy)):
+        if not MIN_FOCAL_PX <= f <= MAX_FOCAL_PX:
+            return (
+                f"focal length {name}={f:g} px is implausible: expected {MIN_FOCAL_PX:g} to "
+                f"{MAX_FOCAL_PX:,.0f} px (is it in pixels?)"
+            )
+    if max(abs(cx), abs(cy)) > MAX_PIXELS:
+        return (
+            f"principal point ({cx:g}, {cy:g}) is implausible: expected within +-{MAX_PIXELS:,} px"
+        )
+    return None
+
+
+def _dist_problem(dist: tuple[float, ...]) -> str | None:
+    """Why these cannot be OpenCV distortion coefficients, or None when they can."""
+    if dist and len(dist) not in _DIST_LENGTHS:
+        return f"distortion needs 4, 5, 8, 12 or 14 coefficients (OpenCV order), got {len(dist)}"
+    if not all(math.isfinite(v) for v in dist):
+        return f"distortion coefficients must be finite, got {', '.join(f'{v:g}' for v in dist)}"
+    if any(abs(v) > MAX_DIST_COEFF for v in dist):
+        values = ", ".join(f"{v:g}" for v in dist)
+        return f"distortion coefficients are implausible (beyond +-{MAX_DIST_COEFF:g}): {values}"
+    return None
+
+
 def _image_size(size: Iterable[Any]) -> tuple[int, int]:
-    """(width, height) as two positive ints; raises ValueError otherwise."""
+    """(width, height) as two ints from 1 to MAX_PIXELS; raises IntrinsicsError otherwise."""
     values = tuple(size)
     if len(values) != 2:
-        raise ValueError(f"image size must be (width, height), got {values}")
+        raise IntrinsicsError(f"image size must be (width, height), got {len(values)} values")
     out = []
     for v in values:
-        f = float(v)
-        if not (math.isfinite(f) and f > 0 and f == round(f)):
-            raise ValueError(f"image size must be two positive integers, got {values}")
+        try:
+            f = float(v)
+        except (TypeError, ValueError, OverflowError):
+            f = math.nan
+        if not (math.isfinite(f) and 1 <= f <= MAX_PIXELS and f == round(f)):
+            shown = ", ".join(_short(str(v)) for v in values)
+            raise IntrinsicsError(
+                f"image size must be two integers from 1 to {MAX_PIXELS:,}, got ({shown})"
+            )
         out.append(round(f))
     return out[0], out[1]
 
@@ -191,26 +266,50 @@ def _read_text(path: Path) -> str:
     return text
 
 
+# A number as calibration files write it. float() also takes "1_000", " 12", non-ASCII digits
+# and "infinity"; a file holding those is not what it seems, so they are non-numeric here. nan
+# and inf are matched so that they get their own message. No two parts can match the same
+# digits (not `\d+\.?\d*`), so a failing match is linear: 20,000 digits and a letter took 15 s
+# with the ambiguous form.
+_NUMBER = re.compile(
+    r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf|infinity)",
+    flags=re.IGNORECASE | re.ASCII,
+)
+
+
 def _is_number(token: str) -> bool:
-    try:
-        float(token)
-    except ValueError:
-        return False
-    return True
+    return _NUMBER.fullmatch(token) is not None
+
+
+def _short(text: str, limit: int = 40) -> str:
+    """`text` for a one-line message: control characters escaped, at most `limit` characters."""
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text[: limit + 1])
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _listing(names: Iterable[Any], limit: int = 8) -> str:
+    """The first `limit` names, shortened, for 'the file has: ...' messages."""
+    shown = [_short(str(n), 24) for n in names]
+    more = f" and {len(shown) - limit} more" if len(shown) > limit else ""
+    return ", ".join(shown[:limit]) + more or "nothing"
 
 
 def _numbers(values: Iterable[Any], what: str, path: Path) -> np.ndarray:
     """Values as a float64 array; non-numeric or non-finite values are a MonodistError."""
     out = []
     for v in values:
-        if isinstance(v, bool) or not isinstance(v, (int, float, str)):
-            raise MonodistError(f"{what} has a non-numeric value {v!r}", path=path)
-        try:
+        f = math.nan
+        if isinstance(v, str) and _is_number(v.strip()):
             f = float(v)
-        except ValueError:
-            raise MonodistError(f"{what} has a non-numeric value {v!r}", path=path) from None
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            try:
+                f = float(v)
+            except OverflowError:  # an integer with hundreds of digits (JSON allows it)
+                f = math.inf
+        else:
+            raise MonodistError(f"{what} has a non-numeric value {_short(repr(v))}", path=path)
         if not math.isfinite(f):
-            raise MonodistError(f"{what} has a non-finite value ({v})", path=path)
+            raise MonodistError(f"{what} has a non-finite value ({_short(str(v))})", path=path)
         out.append(f)
     return np.array(out, dtype=np.float64)
 
@@ -219,8 +318,8 @@ def _make(path: Path, what: str, **fields: Any) -> Intrinsics:
     """Intrinsics(**fields), with validation errors turned into a MonodistError naming the file."""
     try:
         return Intrinsics(**fields)
-    except ValueError as e:
-        raise MonodistError(f"{what} gives invalid intrinsics: {e}", path=path) from None
+    except IntrinsicsError as e:
+        raise MonodistError(f"{what} gives invalid intrinsics: {e.message}", path=path) from None
 
 
 def _from_matrix(
@@ -245,7 +344,8 @@ def _from_matrix(
             f"got {m[2].tolist()}",
             path=path,
         )
-    m = m / s
+    with np.errstate(all="ignore"):  # a tiny s overflows: inf is then refused by Intrinsics
+        m = m / s
     return _make(
         path,
         what,
@@ -331,7 +431,7 @@ def _load_kitti(path: Path, entries: dict[str, list[list[str]]], camera: str) ->
         if key is None:
             raise MonodistError(
                 f"no {' or '.join(candidates)} in the calibration file "
-                f"(it has: {', '.join(entries)})",
+                f"(it has: {_listing(entries)})",
                 path=path,
             )
         size_key, dist_key, shape = f"S_rect_0{i}", None, (3, 4)
@@ -339,7 +439,7 @@ def _load_kitti(path: Path, entries: dict[str, list[list[str]]], camera: str) ->
         key = f"K_0{i}"
         if key not in entries:
             raise MonodistError(
-                f"no {key} in the calibration file (it has: {', '.join(entries)})", path=path
+                f"no {key} in the calibration file (it has: {_listing(entries)})", path=path
             )
         size_key, dist_key, shape = f"S_0{i}", f"D_0{i}", (3, 3)
 
@@ -349,8 +449,8 @@ def _load_kitti(path: Path, entries: dict[str, list[list[str]]], camera: str) ->
         s = _kitti_values(entries, size_key, path, 2)
         try:
             size = _image_size(s)
-        except ValueError as e:
-            raise MonodistError(f"{size_key}: {e}", path=path) from None
+        except IntrinsicsError as e:
+            raise MonodistError(f"{size_key}: {e.message}", path=path) from None
     dist: tuple[float, ...] = ()
     if dist_key is not None and dist_key in entries:
         dist = tuple(_numbers(_only(entries, dist_key, path), dist_key, path).tolist())
@@ -359,7 +459,9 @@ def _load_kitti(path: Path, entries: dict[str, list[list[str]]], camera: str) ->
 
 def _only(entries: dict[str, list[list[str]]], key: str, path: Path) -> list[str]:
     if len(entries[key]) > 1:
-        raise MonodistError(f"{key} appears {len(entries[key])} times", path=path)
+        raise MonodistError(
+            f"{key} appears {len(entries[key])} times (which one holds?)", path=path
+        )
     return entries[key][0]
 
 
@@ -378,11 +480,34 @@ _D_KEYS = ("dist_coeffs", "distortion_coefficients", "D", "distCoeffs", "dist")
 _PINHOLE_MODELS = ("plumb_bob", "rational_polynomial", "radtan", "radial-tangential", "opencv")
 
 
+# Mappings deeper than this are no calibration (a matrix is a list of lists inside a map).
+_MAX_DEPTH = 16
+
+
+class _DuplicateKey(Exception):
+    """A key given twice in one JSON object (json.loads would silently keep the last)."""
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
 def _load_json(path: Path, text: str) -> Intrinsics:
     try:
-        data = json.loads(text)
+        data = json.loads(text, object_pairs_hook=_unique_keys)
+    except _DuplicateKey as e:
+        raise MonodistError(
+            f"key '{_short(str(e))}' appears twice (which one holds?)", path
+        ) from None
     except json.JSONDecodeError as e:
         raise MonodistError(f"invalid JSON: {e.msg} (line {e.lineno})", path=path) from None
+    except (ValueError, RecursionError) as e:  # a 5000-digit number; arrays nested 1000 deep
+        raise MonodistError(f"invalid JSON: {_short(str(e), 80)}", path=path) from None
     if not isinstance(data, dict):
         raise MonodistError("JSON calibration must be an object", path=path)
     return _from_mapping(path, data)
@@ -398,24 +523,39 @@ def _load_filestorage(path: Path, text: str) -> Intrinsics:
     )
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
-        root = fs.root()
-        if not (fs.isOpened() and root.isMap()):
-            raise MonodistError(unknown, path=path)
-        data = _node_to_python(root)
-        fs.release()
     except (cv2.error, SystemError):
         # cv2 reports parse errors as cv2.error, or as SystemError from the constructor.
         raise MonodistError(unknown, path=path) from None
+    try:
+        root = fs.root()
+        if not (fs.isOpened() and root.isMap()):
+            raise MonodistError(unknown, path=path)
+        data = _node_to_python(root, path)
+    except cv2.error:
+        raise MonodistError(unknown, path=path) from None
+    finally:
+        fs.release()
     return _from_mapping(path, data)
 
 
-def _node_to_python(node: Any) -> Any:
-    """A cv2.FileNode as plain dict / list / float / int / str."""
+def _node_to_python(node: Any, path: Path, depth: int = 0) -> Any:
+    """A cv2.FileNode as plain dict / list / float / int / str.
+
+    A key twice in one map is an error (cv2 keeps both and getNode would pick one silently),
+    and so is nesting deeper than _MAX_DEPTH (no calibration is; it bounds the recursion).
+    """
+    if depth > _MAX_DEPTH:
+        raise MonodistError(f"nested more than {_MAX_DEPTH} levels deep", path=path)
     if node.isMap():
+        out: dict[str, Any] = {}
         names = node.keys()  # a FileNode is not iterable
-        return {key: _node_to_python(node.getNode(key)) for key in names}
+        for key in names:
+            if key in out:
+                raise MonodistError(f"key '{_short(key)}' appears twice (which one holds?)", path)
+            out[key] = _node_to_python(node.getNode(key), path, depth + 1)
+        return out
     if node.isSeq():
-        return [_node_to_python(node.at(i)) for i in range(node.size())]
+        return [_node_to_python(node.at(i), path, depth + 1) for i in range(node.size())]
     if node.isInt():
         return int(node.real())
     if node.isReal():
@@ -426,9 +566,16 @@ def _node_to_python(node: Any) -> Any:
 
 
 def _flatten(value: Any) -> list[Any]:
-    if isinstance(value, (list, tuple)):
-        return [v for item in value for v in _flatten(item)]
-    return [value]
+    """The leaves of nested lists, in order (iterative: deep JSON must not exhaust the stack)."""
+    out: list[Any] = []
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, (list, tuple)):
+            stack.extend(reversed(item))
+        else:
+            out.append(item)
+    return out
 
 
 def _matrix_values(value: Any, what: str, path: Path) -> np.ndarray:
@@ -440,17 +587,38 @@ def _matrix_values(value: Any, what: str, path: Path) -> np.ndarray:
         rows, cols = value.get("rows"), value.get("cols")
         if rows is not None and cols is not None:
             shape = _numbers([rows, cols], f"{what} rows/cols", path)
-            if shape[0] * shape[1] != values.size:
+            if not all(1 <= n <= 16 and n == round(n) for n in shape):
                 raise MonodistError(
-                    f"{what} says {rows}x{cols} but has {values.size} values", path=path
+                    f"{what} rows/cols must be integers from 1 to 16, got "
+                    f"{_short(str(rows))}x{_short(str(cols))}",
+                    path=path,
+                )
+            if round(shape[0]) * round(shape[1]) != values.size:
+                raise MonodistError(
+                    f"{what} says {round(shape[0])}x{round(shape[1])} but has {values.size} values",
+                    path=path,
                 )
         return values
     return _numbers(_flatten(value), what, path)
 
 
+def _one_key(data: Mapping[str, Any], keys: tuple[str, ...], path: Path) -> str | None:
+    """The one of `keys` the mapping uses (aliases such as K / camera_matrix), None if none.
+
+    Two aliases with different values are an error: which one the user meant is a guess.
+    """
+    present = [k for k in keys if k in data]
+    for other in present[1:]:
+        if data[other] != data[present[0]]:
+            raise MonodistError(
+                f"both {present[0]} and {other} are given, with different values", path=path
+            )
+    return present[0] if present else None
+
+
 def _from_mapping(path: Path, data: Mapping[str, Any]) -> Intrinsics:
     """Intrinsics from a parsed JSON / YAML / XML mapping."""
-    k_key = next((k for k in _K_KEYS if k in data), None)
+    k_key = _one_key(data, _K_KEYS, path)
     if k_key is not None:
         k = _matrix_values(data[k_key], k_key, path)
         if k.size != 9:
@@ -464,18 +632,18 @@ def _from_mapping(path: Path, data: Mapping[str, Any]) -> Intrinsics:
     else:
         raise MonodistError(
             f"no camera matrix: expected one of {', '.join(_K_KEYS)} (or fx, fy, cx, cy); "
-            f"the file has: {', '.join(map(str, data)) or 'nothing'}",
+            f"the file has: {_listing(data)}",
             path=path,
         )
 
     model = data.get("distortion_model")
     if isinstance(model, str) and model and model.lower() not in _PINHOLE_MODELS:
         raise MonodistError(
-            f"distortion_model {model!r} is not supported: monodist undistorts with OpenCV's "
-            f"pinhole model ({', '.join(_PINHOLE_MODELS)})",
+            f"distortion_model '{_short(model)}' is not supported: monodist undistorts with "
+            f"OpenCV's pinhole model ({', '.join(_PINHOLE_MODELS)})",
             path=path,
         )
-    d_key = next((k for k in _D_KEYS if k in data), None)
+    d_key = _one_key(data, _D_KEYS, path)
     dist = () if d_key is None else tuple(_matrix_values(data[d_key], d_key, path).tolist())
 
     size = None
@@ -485,8 +653,8 @@ def _from_mapping(path: Path, data: Mapping[str, Any]) -> Intrinsics:
         elif "image_width" in data and "image_height" in data:
             wh = _numbers([data["image_width"], data["image_height"]], "image_width/height", path)
             size = _image_size(wh)
-    except ValueError as e:
-        raise MonodistError(str(e), path=path) from None
+    except IntrinsicsError as e:
+        raise MonodistError(e.message, path=path) from None
     return _from_matrix(matrix, what, path, image_size=size, dist=dist)
 
 
@@ -538,7 +706,9 @@ class CalibrationSource:
         --calib FILE: one calibration for all frames (parsed now, so errors come before any
         frame). --calib DIR: DIR/<image stem>.txt for each image (KITTI object folders carry one
         calib per frame). --fx [--fy] [--cx --cy]: fy defaults to fx, cx/cy to the frame centre.
-        --hfov DEG: an ideal camera with that horizontal field of view.
+        --hfov DEG: an ideal camera with that horizontal field of view, HFOV_RANGE_DEG (1 to 170
+        degrees). Focal lengths and principal points are held to Intrinsics' bounds here, so a
+        bad flag fails before the first frame.
         """
         manual = {"--fx": fx, "--fy": fy, "--cx": cx, "--cy": cy}
         given = [flag for flag, v in manual.items() if v is not None]
@@ -550,8 +720,9 @@ class CalibrationSource:
         if hfov is not None:
             if given:
                 raise MonodistError(f"pass either --hfov or {', '.join(given)}, not both")
-            if not (math.isfinite(hfov) and 0.0 < hfov < 180.0):
-                raise MonodistError(f"--hfov must be between 0 and 180 degrees, got {hfov:g}")
+            problem = _hfov_problem(hfov)
+            if problem:
+                raise MonodistError(f"--hfov {problem}")
             return cls(lambda _path, w, h: Intrinsics.from_hfov(hfov, w, h), f"--hfov {hfov:g}")
         if fx is None:
             if given:
@@ -561,8 +732,14 @@ class CalibrationSource:
             if v is not None and not math.isfinite(v):
                 raise MonodistError(f"{flag} must be a finite number, got {v}")
         for flag, v in (("--fx", fx), ("--fy", fy)):
-            if v is not None and v <= 0:
-                raise MonodistError(f"{flag} must be a positive focal length in pixels, got {v:g}")
+            if v is not None and not MIN_FOCAL_PX <= v <= MAX_FOCAL_PX:
+                raise MonodistError(
+                    f"{flag} must be a positive focal length in pixels, from {MIN_FOCAL_PX:g} to "
+                    f"{MAX_FOCAL_PX:,.0f}, got {v:g}"
+                )
+        for flag, v in (("--cx", cx), ("--cy", cy)):
+            if v is not None and abs(v) > MAX_PIXELS:
+                raise MonodistError(f"{flag} must be within +-{MAX_PIXELS:,} px, got {v:g}")
         if (cx is None) != (cy is None):
             raise MonodistError("pass --cx and --cy together (or neither, for the frame centre)")
         fy_ = fx if fy is None else fy

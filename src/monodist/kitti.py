@@ -17,6 +17,7 @@ trailer like a truck) and punishing the detector for seeing them would teach it 
 
 from __future__ import annotations
 
+import re
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -45,6 +46,21 @@ KITTI_FRAME_SIZES: dict[float, tuple[int, int]] = {
     718.3: (1238, 374),  # 2011_09_29
     718.9: (1241, 376),  # 2011_10_03
 }
+
+# Every number of a label line lies within +-MAX_LABEL_VALUE (pixels, metres, radians): KITTI's
+# own extremes are DontCare's -1000 m locations. Larger values are a corrupt file, and would
+# overflow to inf in the squares and products of evaluation.
+MAX_LABEL_VALUE = 1e6
+# Tracking frame numbers: KITTI sequences hold at most ~1,200 frames (raw drives ~5,200). The
+# frames up to the last labelled one are all evaluated (unlabelled ones as empty frames), so a
+# corrupt 999999 would make a million frames (44 s, 360 MB): 99,999 (2.8 h at 10 Hz) is the limit.
+# Track ids are int32, -1 for DontCare.
+MAX_TRACKING_FRAME = 99_999
+MAX_TRACK_ID = 2**31 - 1
+# Numbers as KITTI writes them. float() and int() also take "1_000", non-ASCII digits and
+# "infinity"; a label holding those is not what it seems. Unambiguous (linear) as in camera.py.
+_FLOAT = re.compile(r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?", flags=re.ASCII)
+_INT = re.compile(r"[-+]?\d+", flags=re.ASCII)
 
 _FIELDS = ("type", "truncated", "occluded", "alpha", "x1", "y1", "x2", "y2", "h", "w", "l", "x",
            "y", "z", "rotation_y", "score")  # fmt: skip
@@ -88,7 +104,12 @@ class FrameBoxes:
 
 
 def parse_label_line(line: str, path: str | Path, line_no: int) -> KittiObject:
-    """Parse one label line; errors name the file, the line and the field."""
+    """Parse one label line; errors name the file, the line and the field.
+
+    Numbers must be plain decimals within +-MAX_LABEL_VALUE (nan, inf, 1e308 are refused) and
+    `occluded` an integer: a label is ground truth, and a wrong value in it is silently wrong
+    everywhere downstream.
+    """
     tokens = line.split()
     if len(tokens) not in (15, 16):
         raise MonodistError(
@@ -96,17 +117,15 @@ def parse_label_line(line: str, path: str | Path, line_no: int) -> KittiObject:
             "(type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y), 16 with a score",
             path=path,
         )
-    values: list[float] = []
-    for index, token in enumerate(tokens[1:], start=1):
-        try:
-            values.append(float(token))
-        except ValueError:
-            raise MonodistError(
-                f"line {line_no}: field {index + 1} ({_FIELDS[index]}) is not a number: {token!r}",
-                path=path,
-            ) from None
-    if not all(np.isfinite(values)):
-        raise MonodistError(f"line {line_no} holds NaN or inf", path=path)
+    values = [
+        _label_number(token, index, path, line_no)
+        for index, token in enumerate(tokens[1:], start=1)
+    ]
+    if values[1] != round(values[1]):
+        raise MonodistError(
+            f"line {line_no}: field 3 (occluded) must be an integer, got {_short(tokens[2])}",
+            path=path,
+        )
     return KittiObject(
         type=tokens[0],
         truncated=values[0],
@@ -120,20 +139,50 @@ def parse_label_line(line: str, path: str | Path, line_no: int) -> KittiObject:
     )
 
 
+def _label_number(token: str, index: int, path: str | Path, line_no: int) -> float:
+    """Field `index` (0-based, after the type) of a label line as a float, or a MonodistError."""
+    where = f"line {line_no}: field {index + 1} ({_FIELDS[index]})"
+    if token.lower().lstrip("+-") in ("nan", "inf", "infinity"):
+        raise MonodistError(f"{where} is {token}: labels hold finite numbers", path=path)
+    if not _FLOAT.fullmatch(token):
+        raise MonodistError(f"{where} is not a number: {_short(token)}", path=path)
+    value = float(token)
+    if not abs(value) <= MAX_LABEL_VALUE:
+        raise MonodistError(
+            f"{where} is {_short(token)}, beyond +-{MAX_LABEL_VALUE:g}: not a KITTI value",
+            path=path,
+        )
+    return value
+
+
+def _short(token: str, limit: int = 30) -> str:
+    """A token for a one-line message: repr-quoted (control characters escaped), shortened."""
+    text = repr(token[: limit + 1])
+    return text if len(token) <= limit else text[:limit] + "...'"
+
+
 def read_labels(path: str | Path) -> list[KittiObject]:
     """All objects of a KITTI label file (an empty file is a frame without objects)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MonodistError("label file not found", path=path) from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise MonodistError(f"cannot read label file ({error})", path=path) from None
+    text = _read_label_text(path)
     return [
         parse_label_line(line, path, line_no)
         for line_no, line in enumerate(text.splitlines(), start=1)
         if line.strip()
     ]
+
+
+def _read_label_text(path: Path) -> str:
+    """The text of a label file; a UTF-8 byte-order mark is dropped (it would glue to the
+    first type, turning "Car" into an unknown class)."""
+    try:
+        return path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise MonodistError("label file not found", path=path) from None
+    except UnicodeDecodeError:
+        raise MonodistError("cannot read label file: it is not UTF-8 text", path=path) from None
+    except OSError as error:
+        raise MonodistError(f"cannot read label file ({error.strerror})", path=path) from None
 
 
 def write_labels(path: str | Path, objects: Sequence[KittiObject]) -> None:
@@ -309,12 +358,13 @@ def find_layout(root: str | Path) -> str:
 
 
 def read_tracking_labels(path: str | Path) -> dict[int, list[tuple[int, KittiObject]]]:
-    """frame -> [(track id, object)] of a KITTI tracking label file (17 fields, 18 with score)."""
+    """frame -> [(track id, object)] of a KITTI tracking label file (17 fields, 18 with score).
+
+    Frames are integers from 0 to MAX_TRACKING_FRAME (99,999), track ids from -1 (DontCare) to
+    MAX_TRACK_ID; the other fields as in `parse_label_line`.
+    """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as error:
-        raise MonodistError(f"cannot read label file ({error})", path=path) from None
+    text = _read_label_text(path)
     frames: dict[int, list[tuple[int, KittiObject]]] = {}
     for line_no, line in enumerate(text.splitlines(), start=1):
         tokens = line.split()
@@ -327,17 +377,25 @@ def read_tracking_labels(path: str | Path) -> dict[int, list[tuple[int, KittiObj
                 "rotation_y), 18 with a score",
                 path=path,
             )
-        try:
-            frame, track = int(tokens[0]), int(tokens[1])
-        except ValueError:
-            raise MonodistError(
-                f"line {line_no}: frame and track_id must be integers, got {tokens[:2]}", path=path
-            ) from None
-        if frame < 0:
-            raise MonodistError(f"line {line_no}: negative frame number {frame}", path=path)
+        frame = _bounded_int(tokens[0], "frame", 0, MAX_TRACKING_FRAME, path, line_no)
+        track = _bounded_int(tokens[1], "track_id", -1, MAX_TRACK_ID, path, line_no)
         obj = parse_label_line(" ".join(tokens[2:]), path, line_no)
         frames.setdefault(frame, []).append((track, obj))
     return frames
+
+
+def _bounded_int(token: str, name: str, lo: int, hi: int, path: Path, line_no: int) -> int:
+    """An integer field of a tracking line, from `lo` to `hi`, or a MonodistError."""
+    if not _INT.fullmatch(token):
+        raise MonodistError(
+            f"line {line_no}: {name} must be an integer, got {_short(token)}", path=path
+        )
+    value = int(token) if len(token) <= 20 else None  # int() refuses 4300+ digits anyway
+    if value is None or not lo <= value <= hi:
+        raise MonodistError(
+            f"line {line_no}: {name} {_short(token)} is outside {lo}..{hi}", path=path
+        )
+    return value
 
 
 def labelled_frames(root: str | Path, need_images: bool = False) -> list[LabelledFrame]:
@@ -353,6 +411,8 @@ def labelled_frames(root: str | Path, need_images: bool = False) -> list[Labelle
     frames = _object_frames(root) if layout == "object" else _tracking_frames(root)
     if not frames:
         folder = root / ("label_2" if layout == "object" else "label_02")
+        if _label_files(folder):  # tracking files without a line, and no images to count
+            raise MonodistError("its label files hold no frames (all empty, no image_02/)", folder)
         raise MonodistError("holds no .txt label files", path=folder)
     if need_images:
         missing = [f for f in frames if f.image is None]
@@ -408,7 +468,7 @@ def _tracking_frames(root: Path) -> list[LabelledFrame]:
         if image_dir.is_dir():
             numbers |= {
                 int(p.stem) for p in image_dir.iterdir()
-                if p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isdigit()
+                if p.suffix.lower() in IMAGE_SUFFIXES and p.stem.isascii() and p.stem.isdigit()
             }  # fmt: skip
         elif numbers:
             numbers |= set(range(max(numbers) + 1))  # unlabelled frames in between are empty

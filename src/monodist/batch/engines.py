@@ -7,7 +7,11 @@ docs/batch.md.
 
 Local: a `multiprocessing` pool of spawned processes (not forked: onnxruntime's thread pool does
 not survive a fork), each with its own onnxruntime session made once. Workers ignore Ctrl-C; the
-parent stops them (`Pool.terminate`) and the unfinished inputs are redone by `--resume`.
+parent stops them (`Pool.terminate`) and the unfinished inputs are redone by `--resume`. A worker
+that dies mid-input (killed, out of memory) would leave `Pool` waiting forever for a result that
+never comes: each worker says which input it starts and its pid, and an input whose worker is
+gone is recorded failed (`--resume` redoes it) while the pool replaces the worker and the rest
+go on.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from monodist.errors import MonodistError
 
 # (event, input, frames): ("start", rel, 0) when a worker takes an input, ("frames", rel, n)
 Progress = Callable[[str, str, int], None]
+WORKER_DIED = "the worker process died while running it (killed, or out of memory)"
 
 # Per worker process, set by _init_worker when the pool starts it (never at import).
 _worker: dict[str, Any] = {}
@@ -36,7 +41,7 @@ def _init_worker(options: DetectOptions, queue: Any) -> None:
 
 def _work(task: InputTask) -> InputResult:
     queue = _worker["queue"]
-    queue.put(("start", task.rel, 0))
+    queue.put(("start", task.rel, os.getpid()))  # the parent watches this pid
     return process_input(task, _worker["options"], lambda n: queue.put(("frames", task.rel, n)))
 
 
@@ -55,24 +60,37 @@ def run_local(
         return
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
+    running: dict[str, int] = {}  # input -> pid of the worker running it
 
     def drain() -> None:
         while not queue.empty():
             try:
-                report(*queue.get_nowait())
+                kind, rel, n = queue.get_nowait()
             except Exception:  # queue.Empty races with empty(); nothing to report
                 return
+            if kind == "start":
+                if rel in left:  # (its result may have come first)
+                    running[rel] = n
+                n = 0
+            report(kind, rel, n)
 
+    left = {task.rel for task in tasks}
     with ctx.Pool(workers, initializer=_init_worker, initargs=(options, queue)) as pool:
         results = pool.imap_unordered(_work, tasks)
-        for _ in tasks:
-            while True:
-                try:
-                    result = results.next(timeout=0.2)
-                    break
-                except mp.TimeoutError:
-                    drain()
+        while left:
+            try:
+                result = results.next(timeout=0.2)
+            except mp.TimeoutError:
+                drain()
+                alive = {p.pid for p in mp.active_children()}
+                for rel in [r for r, pid in running.items() if pid not in alive]:
+                    del running[rel]
+                    left.discard(rel)
+                    yield InputResult(rel, "failed", WORKER_DIED)
+                continue
             drain()
+            running.pop(result.rel, None)
+            left.discard(result.rel)
             yield result
         # leaving the with-block (also on Ctrl-C or an error) terminates the workers
 

@@ -16,6 +16,7 @@ Output layout under the run folder DIR:
 from __future__ import annotations
 
 import csv
+import io
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -188,7 +189,6 @@ class CsvSink(Sink):
         self.rows = 0  # boxes written
         self.frames = 0  # frames written (a frame without boxes writes no row)
         self._file: TextIO | None = None
-        self._writer: Any = None
         self._pending = 0
 
     def _open(self) -> None:
@@ -197,16 +197,17 @@ class CsvSink(Sink):
             self._file = self.path.open("w", newline="", encoding="utf-8")
         except OSError as e:
             raise OutputError(f"cannot write: {e.strerror or e}", path=self.path) from None
-        self._writer = csv.writer(self._file)
-        self._writer.writerow([c.name for c in self.columns])
+        csv.writer(self._file).writerow([c.name for c in self.columns])
 
     def write(self, result: FrameResult) -> None:
         if self._file is None:
             self._open()
-        # All rows of a frame in one call, so a Ctrl-C almost never splits a frame.
+        # All rows of a frame in one write, so neither a Ctrl-C nor a full disk splits a frame.
         rows = [[c.value(result, i) for c in self.columns] for i in range(len(result.detections))]
+        text = io.StringIO()
+        csv.writer(text).writerows(rows)
         try:
-            self._writer.writerows(rows)
+            self._file.write(text.getvalue())  # type: ignore[union-attr]
             self._pending += 1
             if self._pending >= self.flush_every:
                 self._file.flush()  # type: ignore[union-attr]
@@ -255,9 +256,13 @@ class FrameSink(Sink):
         if result.annotated is None:
             raise ValueError("FrameSink needs annotated frames")
         if self._dir is None:
-            self._dir = self.root / self._stem
-            self._dir.mkdir(parents=True, exist_ok=True)
-            self._dirs.append(self._dir)
+            folder = self.root / self._stem
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise OutputError(f"cannot write: {e.strerror or e}", path=folder) from None
+            self._dir = folder
+            self._dirs.append(folder)
         path = self._dir / f"{result.frame.index:06d}.jpg"
         # Encoded here and written by Python: cv2.imwrite cannot take every path the OS can.
         ok, data = cv2.imencode(".jpg", result.annotated, [cv2.IMWRITE_JPEG_QUALITY, self.quality])

@@ -71,8 +71,8 @@ class Frame:
 
 def natural_key(path: Path) -> list[object]:
     """Sort key that orders `img2.png` before `img10.png` (digits compare as numbers)."""
-    parts = re.split(r"(\d+)", path.name)
-    return [int(p) if p.isdigit() else p.lower() for p in parts]
+    parts = re.split(r"([0-9]+)", path.name)  # ASCII digits: "²".isdigit() but int("²") fails
+    return [int(p) if p.isascii() and p.isdigit() else p.lower() for p in parts]
 
 
 def to_bgr8(image: np.ndarray) -> np.ndarray:
