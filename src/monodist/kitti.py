@@ -18,7 +18,6 @@ trailer like a truck) and punishing the detector for seeing them would teach it 
 from __future__ import annotations
 
 import re
-import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from monodist.errors import MonodistError
+from monodist.io.imageheader import image_size
 
 DEFAULT_CLASSES: tuple[str, ...] = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
 DEFAULT_IGNORE_TYPES: tuple[str, ...] = ("DontCare", "Person_sitting", "Tram", "Misc")
@@ -255,21 +255,19 @@ def calib_path(root: str | Path, frame_id: str) -> Path | None:
 
 
 def read_image_size(path: str | Path) -> tuple[int, int]:
-    """(width, height) of an image, from the PNG header when possible (no decoding)."""
+    """(width, height) of an image, from its header when possible (no decoding)."""
     path = Path(path)
     try:
         with path.open("rb") as file:
-            head = file.read(24)
+            head = file.read(1 << 18)  # a JPEG's frame header may follow 64 KB of EXIF
     except OSError as error:
         raise MonodistError(f"cannot read image ({error})", path=path) from None
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-        width, height = struct.unpack(">II", head[16:24])
-        return int(width), int(height)
-    import cv2  # only for formats whose header we do not parse
+    size = image_size(head)
+    if size is not None:
+        return size
+    from monodist.io.sources import read_image  # a header we cannot parse: decode
 
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise MonodistError("cannot decode image", path=path)
+    image = read_image(path, max_pixels=None)
     return int(image.shape[1]), int(image.shape[0])
 
 
