@@ -176,6 +176,20 @@ MinDistanceOpt = Annotated[
 DeviceOpt = Annotated[Device, typer.Option(help="Run the model on cpu, cuda or auto.")]
 
 
+class LabelFormat(StrEnum):
+    kitti = "kitti"
+
+
+SaveLabelsOpt = Annotated[
+    LabelFormat | None,
+    typer.Option(
+        help="Also write per-frame result files: kitti writes OUT/labels/STEM/FRAME.txt in the "
+        "KITTI results format (score as the 16th field), for the devkit or `eval --pred`.",
+        show_default=False,
+    ),
+]
+
+
 class Precision(StrEnum):
     """Which shipped model runs: auto picks int8 where the CPU has VNNI and int8 is as accurate
     as fp32 (monodist.cpu)."""
@@ -370,6 +384,7 @@ def detect(
             "--save-video", help="Write an H.264 OUT/STEM.mp4 per video or image sequence."
         ),
     ] = False,
+    save_labels: SaveLabelsOpt = None,
     fps: FpsOpt = 10.0,
     vid_stride: VidStrideOpt = 1,
     max_frames: MaxFramesOpt = None,
@@ -410,6 +425,10 @@ def detect(
             sinks.append(FrameSink(out / "frames"))
         if save_video:
             sinks.append(VideoSink(out))
+        if save_labels is LabelFormat.kitti:
+            from monodist.io.kitti_results import KittiLabelSink
+
+            sinks.append(KittiLabelSink(out / "labels"))
         model_file, chosen = _model_path(model, precision)
         detector = OnnxDetector(
             model_file,
@@ -631,6 +650,16 @@ def eval_(
         ),
     ] = None,
     precision: PrecisionOpt = Precision.auto,
+    pred: Annotated[
+        Path | None,
+        typer.Option(
+            help="Score KITTI result files instead of running a model: one FRAME.txt per "
+            "labelled frame (SEQ/FRAME.txt for tracking), from `detect --save-labels kitti` or "
+            "any other tool. Distances are the files' locations.",
+            file_okay=False,
+            show_default=False,
+        ),
+    ] = None,
     gt_boxes: Annotated[
         bool,
         typer.Option(
@@ -688,12 +717,14 @@ def eval_(
         from monodist.evaluate import EvalConfig, evaluate
         from monodist.report import full_report
 
-        if gt_boxes and model is not None:
-            raise MonodistError("--gt-boxes runs no detector: leave out --model")
-        model_file, chosen = (None, "") if gt_boxes else _model_path(model, precision)
+        if gt_boxes + (model is not None) + (pred is not None) > 1:
+            raise MonodistError("give one of --model, --pred and --gt-boxes")
+        no_model = gt_boxes or pred is not None
+        model_file, chosen = (None, "") if no_model else _model_path(model, precision)
         config = EvalConfig(
             data=data,
             model=model_file,
+            pred=pred,
             precision=chosen,
             gt_boxes=gt_boxes,
             distance=distance.value,

@@ -1,10 +1,13 @@
 """`monodist eval`: detection AP and distance accuracy on labelled KITTI frames.
 
-Two modes. With ground-truth boxes (`gt_boxes`) the labelled 2D boxes and classes go straight to
-the distance methods: it measures the distance step alone, and needs only labels and calib files.
-With a model, the detector runs on the images; AP is computed per class at IoU 0.5 and 0.7, and
-the distance metrics are computed on the detections matched to a labelled box (IoU >= 0.5), so a
-missed car is missing from the distance figures rather than counted as an error.
+Three modes. With ground-truth boxes (`gt_boxes`) the labelled 2D boxes and classes go straight
+to the distance methods: it measures the distance step alone, and needs only labels and calib
+files. With a model, the detector runs on the images; AP is computed per class at IoU 0.5 and
+0.7, and the distance metrics are computed on the detections matched to a labelled box (IoU >=
+0.5), so a missed car is missing from the distance figures rather than counted as an error. With
+`pred`, a folder of KITTI result files (one `<frame key>.txt` per labelled frame, from monodist
+`detect --save-labels kitti` or any other tool) takes the model's place: the same AP, and the
+distance metrics on the files' own locations (reported as the method "pred"), no model run.
 
 AP rules (monodist.ap): all-point interpolation over every labelled box (no KITTI difficulty
 levels, no minimum height); DontCare regions are ignored; as in the KITTI devkit, a Van is neither
@@ -44,6 +47,7 @@ if TYPE_CHECKING:
 
 VEHICLES = kitti.VEHICLES
 VEHICLE_GROUP = "vehicle"
+PRED_METHOD = "pred"  # the distances of --pred result files
 AP_IOUS: tuple[float, ...] = (0.5, 0.7)
 MATCH_IOU = 0.5
 # Detector settings for AP: every box down to a low score, as AP needs the whole ranking.
@@ -71,6 +75,7 @@ class EvalConfig:
 
     data: Path
     model: Path | None = None
+    pred: Path | None = None  # KITTI result files instead of a model
     precision: str = ""  # how the model was chosen, e.g. "fp32 (no VNNI)"
     gt_boxes: bool = False
     distance: str = "fused"
@@ -85,8 +90,11 @@ class EvalConfig:
     fps: float = 10.0  # frame rate of tracking sequences (KITTI: 10 Hz)
 
     def __post_init__(self) -> None:
-        if self.gt_boxes == (self.model is not None):
-            raise MonodistError("give either a model or --gt-boxes (not both, not neither)")
+        if self.gt_boxes + (self.model is not None) + (self.pred is not None) != 1:
+            raise MonodistError("give one of a model, --pred or --gt-boxes")
+        if self.pred is not None:  # the files' own distances are scored, under this name
+            object.__setattr__(self, "distance", PRED_METHOD)
+            object.__setattr__(self, "track", False)
         unknown = [c for c in self.classes if c not in kitti.DEFAULT_CLASSES]
         if unknown or not self.classes:
             raise MonodistError(
@@ -96,7 +104,7 @@ class EvalConfig:
             raise MonodistError(f"--fps must be positive, got {self.fps:g}")
         if not self.max_depth_m > 0:
             raise MonodistError(f"--max-depth must be positive, got {self.max_depth_m:g}")
-        if self.distance not in available_methods():
+        if self.distance not in (*available_methods(), PRED_METHOD):
             get_method(self.distance)  # raises with the list of known methods
 
 
@@ -297,6 +305,12 @@ def evaluate(
             iou=AP_NMS_IOU,
             threads=config.threads,
         )
+    preds = None  # frame key -> its detections, with --pred: all read (and checked) up front
+    if config.pred is not None:
+        from monodist.io.kitti_results import read_results, result_files
+
+        files = result_files(config.pred, [frame.key for frame in frames])
+        preds = {key: read_results(path) for key, path in files.items()}
     groups = _groups(config.classes)
     samples = DistanceSamples()
     n_labelled = dict.fromkeys(groups, 0)
@@ -318,19 +332,25 @@ def evaluate(
         for group in groups:
             members = group_members(group)
             n_labelled[group] += sum(o.type in members for o in compress(labelled, in_range))
-        if detector is None:  # the labelled boxes are the detections, matched to themselves
+        if config.gt_boxes:  # the labelled boxes are the detections, matched to themselves
             boxes = _gt_detections(labelled, config.classes)
             matched = np.arange(len(labelled))
             wh = _frame_size(frame, intrinsics)
         else:
-            image = read_image(frame.image)  # type: ignore[arg-type]
-            wh = (image.shape[1], image.shape[0])
-            dets = detector(image)
+            if preds is not None:
+                dets, wh = preds[frame.key], (0, 0)
+            else:
+                image = read_image(frame.image)  # type: ignore[arg-type]
+                wh = (image.shape[1], image.shape[0])
+                dets = detector(image)  # type: ignore[misc]
             all_dets.append(dets)
             all_objects.append(frame.objects)
             boxes = dets[dets.score >= config.conf]
             matched = match_detections(boxes, np.array([o.bbox for o in labelled]))
-        results = {name: m(boxes, intrinsics, wh) for name, m in methods.items()}
+        if preds is not None:
+            results = {PRED_METHOD: boxes}
+        else:
+            results = {name: m(boxes, intrinsics, wh) for name, m in methods.items()}
         scored = in_range & (matched >= 0)
         targets = [o for o, ok in zip(labelled, scored, strict=True) if ok]
         if targets:
@@ -338,7 +358,7 @@ def evaluate(
         if tracking is not None:
             track_ids = [frame.track_ids[i] for i in keep] if frame.track_ids else []
             tracking.add(frame.key, labelled, track_ids, results[config.distance], matched)
-    detection = None if detector is None else detection_ap(all_dets, all_objects, groups)
+    detection = None if config.gt_boxes else detection_ap(all_dets, all_objects, groups)
     return EvalResult(
         config=config,
         layout=layout,

@@ -304,4 +304,4 @@ def _process(
     annotated = None if stages.annotator is None else stages.annotator.annotate(image, detections)
     if image is not frame.image:  # sinks see the frame the detector saw
         frame = dataclasses.replace(frame, image=image)
-    return FrameResult(source, stem, frame, detections, annotated)
+    return FrameResult(source, stem, frame, detections, annotated, intrinsics)

@@ -33,6 +33,7 @@ from monodist.names import printable
 from monodist.track.warning import LEVELS
 
 if TYPE_CHECKING:
+    from monodist.camera import Intrinsics
     from monodist.io.sources import Frame, FrameSource
 
 
@@ -42,6 +43,7 @@ class FrameResult:
 
     stem: the source's unique output name in this run. annotated: the frame with boxes drawn
     (None when no sink asked for it). frame.image is the frame the detector saw (undistorted).
+    intrinsics: the camera of that frame (sinks writing 3D formats need its principal point).
     """
 
     source: FrameSource
@@ -49,6 +51,7 @@ class FrameResult:
     frame: Frame
     detections: Detections
     annotated: np.ndarray | None = None
+    intrinsics: Intrinsics | None = None
 
 
 class Sink:
