@@ -119,3 +119,17 @@ def test_bad_result_folders_are_one_line(tmp_path: Path, damage: str, words: str
     assert result.exit_code == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and words in lines[0], lines
+
+
+def test_batch_saves_labels_per_input(tmp_path: Path) -> None:
+    root = tmp_path / "archive" / "cam"
+    shutil.copytree(VAL / "image_2", root / "stills")
+    shutil.copy(VAL / "calib" / "000846.txt", root / "calib.txt")
+    out = tmp_path / "out"
+    result = cli("batch", tmp_path / "archive", "--out", out, "--workers", "1",
+                 "--save-labels", "kitti", "-q")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    labels = out / "cam" / "stills" / "labels" / "stills"
+    assert sorted(p.name for p in labels.iterdir()) == ["000846.txt", "001206.txt"]
+    assert all(len(kitti.read_labels(p)) > 0 for p in labels.iterdir())
+    assert not list(out.rglob("*.partial"))

@@ -525,6 +525,7 @@ def batch(
     save_video: Annotated[
         bool, typer.Option("--save-video", help="Also write OUT/<input>/annotated.mp4.")
     ] = False,
+    save_labels: SaveLabelsOpt = None,
     fps: FpsOpt = 10.0,
     vid_stride: VidStrideOpt = 1,
     max_frames: MaxFramesOpt = None,
@@ -580,6 +581,7 @@ def batch(
             max_frames=max_frames,
             max_pixels=_max_pixels(max_megapixels),
             save_video=save_video,
+            save_labels=None if save_labels is None else save_labels.value,
             threads=threads or max(1, cores // n_workers),
             tracking=_tracking_options(
                 track, lane_half_width, ttc_caution, ttc_danger, min_distance

@@ -56,6 +56,7 @@ class DetectOptions:
     max_frames: int | None = None
     max_pixels: int | None = MAX_PIXELS
     save_video: bool = False
+    save_labels: str | None = None  # "kitti": OUT/<input>/labels/<stem>/<frame>.txt
     threads: int = 1  # onnxruntime intra-op threads per worker
     tracking: TrackingOptions | None = None
 
@@ -169,10 +170,11 @@ def process_input(
     tag = f".{os.getpid()}{PARTIAL}"
     _remove_stale(out_dir)
     tmp_csv = out_dir / ("detections.csv" + tag)
-    tmp_video = out_dir / ("video" + tag)
+    tmp_video = out_dir / ("video" + tag)  # folders: the sinks write files inside
+    tmp_labels = out_dir / ("labels" + tag)
     try:
         with _captured_warnings(result.warnings):
-            _run(task, options, report, result, tmp_csv, tmp_video)
+            _run(task, options, report, result, tmp_csv, (tmp_video, tmp_labels))
     except MonodistError as error:
         result.error = _reason(str(error), task)
     except Exception as error:  # one bad input never stops the run; say what it was
@@ -183,6 +185,7 @@ def process_input(
         if result.status != "done":
             tmp_csv.unlink(missing_ok=True)
         shutil.rmtree(tmp_video, ignore_errors=True)
+        shutil.rmtree(tmp_labels, ignore_errors=True)
     return result
 
 
@@ -223,7 +226,7 @@ def _run(
     report: Callable[[int], None] | None,
     result: InputResult,
     tmp_csv: Path,
-    tmp_video: Path,
+    tmp_dirs: tuple[Path, Path],
 ) -> None:
     from monodist import pipeline
     from monodist.camera import CalibrationSource
@@ -253,7 +256,11 @@ def _run(
     stats = _Stats(report)
     sinks: list[Sink] = [CsvSink(tmp_csv), stats]
     if options.save_video:
-        sinks.append(VideoSink(tmp_video))
+        sinks.append(VideoSink(tmp_dirs[0]))
+    if options.save_labels == "kitti":
+        from monodist.io.kitti_results import KittiLabelSink
+
+        sinks.append(KittiLabelSink(tmp_dirs[1]))
     summary = pipeline.run(
         [source], detector, calibration, method, sinks, progress=False, tracking=options.tracking
     )
@@ -273,7 +280,7 @@ def _run(
     result.closest_vehicle_m = _rounded(stats.closest)
     result.min_ttc_s = _rounded(stats.min_ttc)
     result.collision_warnings = stats.warnings
-    _publish(tmp_csv, tmp_video, result)
+    _publish(tmp_csv, *tmp_dirs, result)
     if source_report.cut_short:
         result.status = "failed"
         result.error = f"video ends early ({source_report.cut_short}); its frames are kept"
@@ -305,8 +312,14 @@ def _remove_stale(out_dir: Path) -> None:
                 stale.unlink(missing_ok=True)
 
 
-def _publish(tmp_csv: Path, tmp_video: Path, result: InputResult) -> None:
-    """Rename the finished outputs to their final names (each rename is atomic)."""
+def _publish(tmp_csv: Path, tmp_video: Path, tmp_labels: Path, result: InputResult) -> None:
+    """Rename the finished outputs to their final names (each rename is atomic; an earlier
+    run's labels folder is removed first)."""
+    if tmp_labels.is_dir():
+        final_labels = tmp_labels.parent / "labels"
+        shutil.rmtree(final_labels, ignore_errors=True)
+        os.replace(tmp_labels, final_labels)
+        result.outputs.append(final_labels.name)
     final_csv = tmp_csv.parent / "detections.csv"
     if not tmp_csv.exists():  # no frame had a box: still write the header-only CSV
         from monodist.io.sinks import CSV_HEADER
