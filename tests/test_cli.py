@@ -359,3 +359,14 @@ def test_train_distance_command(tmp_path: Path) -> None:
     result = runner.invoke(app, [*args, "--out", str(out), "--epochs", "1", "-q"])
     assert result.exit_code == 0, result.output
     assert out.is_file() and out.with_suffix(".json").is_file()
+
+
+def test_help_groups_the_options_into_panels() -> None:
+    """Each command's --help lists its options under the shared panels, in reading order."""
+    text = runner.invoke(app, ["detect", "--help"], env={"COLUMNS": "120"}).stdout
+    panels = ["Input", "Camera", "Model", "Distance", "Tracking", "Output"]
+    positions = [text.find(f"─ {p} ─") for p in panels]
+    assert all(p >= 0 for p in positions) and positions == sorted(positions), positions
+    assert text.find("--calib") > positions[1] and text.find("--save-labels") > positions[5]
+    for command in ("batch", "eval", "info", "train", "train-distance", "export"):
+        assert runner.invoke(app, [command, "--help"]).exit_code == 0

@@ -1,0 +1,222 @@
+"""`monodist detect`: boxes and distances for images, image folders and videos."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from monodist.cli.common import (
+    check_distance_model,
+    cli_logging,
+    max_pixels,
+    model_path,
+    quiet_opencv,
+    split_classes,
+    tracking_options,
+    user_errors,
+    wants_debug,
+)
+from monodist.cli.options import (
+    CAMERA,
+    OUTPUT,
+    CameraHeightOpt,
+    CameraOpt,
+    ClassesOpt,
+    ConfOpt,
+    DebugOpt,
+    Device,
+    DeviceOpt,
+    DistanceModelOpt,
+    DistanceName,
+    DistanceOpt,
+    FpsOpt,
+    ImgszOpt,
+    IouOpt,
+    LabelFormat,
+    LaneOpt,
+    MaxFramesOpt,
+    MaxMegapixelsOpt,
+    MinDistanceOpt,
+    ModelOpt,
+    NamesOpt,
+    Precision,
+    PrecisionOpt,
+    QuietOpt,
+    SaveLabelsOpt,
+    ThreadsOpt,
+    TrackOpt,
+    TtcCautionOpt,
+    TtcDangerOpt,
+    VidStrideOpt,
+    finite,
+)
+from monodist.errors import MonodistError
+
+
+def detect(
+    ctx: typer.Context,
+    sources: Annotated[
+        list[str],
+        typer.Argument(
+            help="Images, folders of images (a sequence), globs ('frames/*.png') or videos.",
+            show_default=False,
+        ),
+    ],
+    # Input
+    fps: FpsOpt = 10.0,
+    vid_stride: VidStrideOpt = 1,
+    max_frames: MaxFramesOpt = None,
+    max_megapixels: MaxMegapixelsOpt = 100.0,
+    # Camera
+    calib: Annotated[
+        Path | None,
+        typer.Option(
+            help="Calibration file (KITTI, OpenCV YAML/JSON, ...), or a folder with "
+            "STEM.txt per image STEM.png.",
+            show_default=False,
+            rich_help_panel=CAMERA,
+        ),
+    ] = None,
+    camera: CameraOpt = "P2",
+    fx: Annotated[
+        float | None,
+        typer.Option(
+            callback=finite,
+            help="Focal length in pixels (instead of --calib).",
+            rich_help_panel=CAMERA,
+        ),
+    ] = None,
+    fy: Annotated[
+        float | None,
+        typer.Option(
+            callback=finite, help="Vertical focal length. Default: fx.", rich_help_panel=CAMERA
+        ),
+    ] = None,
+    cx: Annotated[
+        float | None,
+        typer.Option(
+            callback=finite,
+            help="Principal point x. Default: the frame centre.",
+            rich_help_panel=CAMERA,
+        ),
+    ] = None,
+    cy: Annotated[
+        float | None,
+        typer.Option(
+            callback=finite,
+            help="Principal point y. Default: the frame centre.",
+            rich_help_panel=CAMERA,
+        ),
+    ] = None,
+    hfov: Annotated[
+        float | None,
+        typer.Option(
+            callback=finite,
+            help="Horizontal field of view in degrees (an ideal camera).",
+            rich_help_panel=CAMERA,
+        ),
+    ] = None,
+    # Model
+    model: ModelOpt = None,
+    precision: PrecisionOpt = Precision.auto,
+    names: NamesOpt = None,
+    imgsz: ImgszOpt = None,
+    conf: ConfOpt = 0.25,
+    iou: IouOpt = 0.45,
+    classes: ClassesOpt = None,
+    device: DeviceOpt = Device.cpu,
+    threads: ThreadsOpt = None,
+    # Distance
+    distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
+    camera_height: CameraHeightOpt = None,
+    distance_model: DistanceModelOpt = None,
+    # Tracking
+    track: TrackOpt = True,
+    lane_half_width: LaneOpt = 1.8,
+    ttc_caution: TtcCautionOpt = 4.0,
+    ttc_danger: TtcDangerOpt = 2.0,
+    min_distance: MinDistanceOpt = 5.0,
+    # Output
+    out: Annotated[
+        Path, typer.Option(help="Run folder for all outputs.", rich_help_panel=OUTPUT)
+    ] = Path("runs/detect"),
+    no_frames: Annotated[
+        bool,
+        typer.Option("--no-frames", help="Do not write annotated frames.", rich_help_panel=OUTPUT),
+    ] = False,
+    save_video: Annotated[
+        bool,
+        typer.Option(
+            "--save-video",
+            help="Write an H.264 OUT/STEM.mp4 per video or image sequence.",
+            rich_help_panel=OUTPUT,
+        ),
+    ] = False,
+    save_labels: SaveLabelsOpt = None,
+    quiet: QuietOpt = False,
+    debug: DebugOpt = False,
+) -> None:
+    """Detect vehicles and estimate their distance in images, image folders and videos.
+
+    Writes OUT/detections.csv (one row per box), OUT/frames/STEM/FRAME.jpg (annotated)
+    and, with --save-video, OUT/STEM.mp4 (STEM: the source's file or folder name).
+    Exit status: 0 done, 1 some source failed or some frames could not be decoded (each is
+    named; the others are kept), 2 bad input (nothing processed), 130 interrupted.
+    """
+    debug = wants_debug(ctx, debug)
+    with user_errors(debug), cli_logging(debug):
+        if not debug:
+            quiet_opencv()
+        from monodist import pipeline
+        from monodist.camera import CalibrationSource
+        from monodist.detector import OnnxDetector, read_names_file
+        from monodist.distance import get_method
+        from monodist.io.sinks import CsvSink, FrameSink, Sink, VideoSink
+
+        if not fps > 0:
+            raise MonodistError(f"--fps must be a positive number, got {fps:g}")
+        calibration = CalibrationSource.from_options(calib, camera, fx, fy, cx, cy, hfov)
+        check_distance_model(distance.value, distance_model)
+        method = get_method(distance.value, camera_height, distance_model)
+        # Sinks write nothing until the first frame is done; VideoSink checks for PyAV now.
+        sinks: list[Sink] = [CsvSink(out / "detections.csv")]
+        if not no_frames:
+            sinks.append(FrameSink(out / "frames"))
+        if save_video:
+            sinks.append(VideoSink(out))
+        if save_labels is LabelFormat.kitti:
+            from monodist.io.kitti_results import KittiLabelSink
+
+            sinks.append(KittiLabelSink(out / "labels"))
+        model_file, chosen = model_path(model, precision)
+        detector = OnnxDetector(
+            model_file,
+            names=None if names is None else read_names_file(names),
+            imgsz=imgsz,
+            conf=conf,
+            iou=iou,
+            classes=split_classes(classes),
+            threads=threads,
+            device=device.value,
+        )
+        tracking = tracking_options(track, lane_half_width, ttc_caution, ttc_danger, min_distance)
+        summary = pipeline.run(
+            sources,
+            detector,
+            calibration,
+            method,
+            sinks,
+            progress=not quiet,
+            fps=fps,
+            vid_stride=vid_stride,
+            max_frames=max_frames,
+            max_pixels=max_pixels(max_megapixels),
+            tracking=tracking,
+        )
+        if summary.frames == 0 and summary.failed and not summary.interrupted:
+            raise typer.Exit(summary.exit_code)  # each failure has been printed already
+        if not quiet or summary.interrupted:
+            typer.echo(f"{summary.line()}; model {model_file.name}, {chosen}")
+        raise typer.Exit(summary.exit_code)

@@ -1,0 +1,302 @@
+"""The options that several commands share, declared once as `Annotated` aliases, and the
+enums behind every choice option.
+
+Each option sits in one help panel; the commands' own options use the same panel names, so
+`--help` reads Input, Camera, Model, Distance, Tracking, Output for every command.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import Enum, StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from monodist.distance import available_methods
+
+# Help panels.
+INPUT = "Input"  # what is read: sources, data folders, frame selection
+CAMERA = "Camera"  # intrinsics: calib files, focal length, field of view
+MODEL = "Model"  # which detector runs (or is trained or exported), its thresholds, where it runs
+DISTANCE = "Distance"  # how distances are estimated from boxes
+TRACKING = "Tracking"  # tracks, closing speed, time to collision, warnings
+OUTPUT = "Output"  # what is written or printed
+
+
+def finite(value: float | None) -> float | None:
+    """Typer callback: refuse nan and inf, which pass every min/max check."""
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"must be a finite number, got {value}")
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# Choices.
+
+
+class Device(StrEnum):
+    """Where onnxruntime runs the model (auto: CUDA when this onnxruntime has it, else CPU)."""
+
+    cpu = "cpu"
+    cuda = "cuda"
+    auto = "auto"
+
+
+# One member per registered distance method (monodist.distance), so --help lists them.
+DistanceName = Enum("DistanceName", {name: name for name in available_methods()}, type=str)
+
+
+class LabelFormat(StrEnum):
+    kitti = "kitti"
+
+
+class Precision(StrEnum):
+    """Which shipped model runs: auto picks int8 where the CPU has VNNI and int8 is as accurate
+    as fp32 (monodist.cpu)."""
+
+    auto = "auto"
+    fp32 = "fp32"
+    int8 = "int8"
+
+
+class Engine(StrEnum):
+    local = "local"
+    ray = "ray"
+
+
+class Arch(StrEnum):
+    """Detector architectures (monodist.train.model.ARCHS; a test keeps the two equal)."""
+
+    yolov7 = "yolov7"
+    yolov7_tiny = "yolov7-tiny"
+    cbam_yolov7 = "cbam-yolov7"
+    cbam_yolov7_tiny = "cbam-yolov7-tiny"
+
+
+class Calibration(StrEnum):
+    """int8 activation-range methods (monodist.train.export.CALIBRATIONS; a test keeps both)."""
+
+    entropy = "entropy"
+    minmax = "minmax"
+    percentile = "percentile"
+
+
+class Assign(StrEnum):
+    """Label assignment: YOLOv7's SimOTA-style ("ota") or YOLOv5's ratio rule."""
+
+    ota = "ota"
+    yolov5 = "yolov5"
+
+
+# ---------------------------------------------------------------------------------------------
+# Input
+
+FpsOpt = Annotated[
+    float,
+    typer.Option(
+        callback=finite,
+        help="Frame rate of image sequences, and of videos whose header has none.",
+        rich_help_panel=INPUT,
+    ),
+]
+VidStrideOpt = Annotated[
+    int, typer.Option(min=1, help="Keep every N-th frame.", rich_help_panel=INPUT)
+]
+MaxFramesOpt = Annotated[
+    int | None,
+    typer.Option(
+        min=1, help="Stop each input after N frames.", show_default=False, rich_help_panel=INPUT
+    ),
+]
+MaxMegapixelsOpt = Annotated[
+    float,
+    typer.Option(
+        callback=finite,
+        min=0.0,
+        help="Refuse images and videos above this many megapixels a frame, read from the file "
+        "header before decoding (a small PNG can decode to gigabytes). 0: no limit.",
+        rich_help_panel=INPUT,
+    ),
+]
+
+# ---------------------------------------------------------------------------------------------
+# Camera
+
+CameraOpt = Annotated[
+    str,
+    typer.Option(
+        help="Camera to read from a KITTI calib: P0..P3, P_rect_02, K_02.", rich_help_panel=CAMERA
+    ),
+]
+
+# ---------------------------------------------------------------------------------------------
+# Model
+
+ModelOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--model",
+        "-m",
+        help="Exported monodist ONNX model. Default: the model installed with monodist.",
+        dir_okay=False,
+        show_default=False,
+        rich_help_panel=MODEL,
+    ),
+]
+PrecisionOpt = Annotated[
+    Precision,
+    typer.Option(
+        help="Precision of the shipped model: auto takes int8 where the CPU has VNNI "
+        "(about 2x faster there) and the int8 copy is within 0.01 AP50 / 0.02 AP70 of fp32 "
+        "on validation (models/README.md), else fp32. Not with --model.",
+        rich_help_panel=MODEL,
+    ),
+]
+NamesOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="Class names, one per line: overrides the model's (needed for a plain YOLOv7 ONNX).",
+        dir_okay=False,
+        show_default=False,
+        rich_help_panel=MODEL,
+    ),
+]
+ImgszOpt = Annotated[
+    int | None,
+    typer.Option(
+        min=32,
+        help="Long side of the network input. Default: the model's (640).",
+        rich_help_panel=MODEL,
+    ),
+]
+ConfOpt = Annotated[
+    float,
+    typer.Option(callback=finite, min=0.0, max=1.0, help="Score threshold.", rich_help_panel=MODEL),
+]
+IouOpt = Annotated[
+    float,
+    typer.Option(
+        callback=finite, min=0.0, max=1.0, help="NMS IoU threshold.", rich_help_panel=MODEL
+    ),
+]
+ClassesOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="Keep only these classes, comma separated: car,van,truck.", rich_help_panel=MODEL
+    ),
+]
+DeviceOpt = Annotated[
+    Device, typer.Option(help="Run the model on cpu, cuda or auto.", rich_help_panel=MODEL)
+]
+ThreadsOpt = Annotated[
+    int | None,
+    typer.Option(
+        min=1,
+        help="onnxruntime threads. Default: all cores.",
+        show_default=False,
+        rich_help_panel=MODEL,
+    ),
+]
+
+# ---------------------------------------------------------------------------------------------
+# Distance
+
+DistanceOpt = Annotated[
+    DistanceName,
+    typer.Option(help="How distances are estimated from boxes.", rich_help_panel=DISTANCE),
+]
+CameraHeightOpt = Annotated[
+    float | None,
+    typer.Option(
+        callback=finite,
+        min=0.01,
+        help="Camera height above the road in metres, for the ground and fused methods. "
+        "Default: KITTI's 1.65.",
+        show_default=False,
+        rich_help_panel=DISTANCE,
+    ),
+]
+DistanceModelOpt = Annotated[
+    Path | None,
+    typer.Option(
+        help="Distance regressor written by `monodist train-distance`, for the learned and fused "
+        "methods. Default: the shipped one.",
+        dir_okay=False,
+        exists=True,
+        show_default=False,
+        rich_help_panel=DISTANCE,
+    ),
+]
+
+# ---------------------------------------------------------------------------------------------
+# Tracking
+
+TrackOpt = Annotated[
+    bool,
+    typer.Option(
+        "--track/--no-track",
+        help="Track boxes through videos and image sequences: ids, smoothed depth, closing "
+        "speed, time to collision, forward-collision warnings.",
+        rich_help_panel=TRACKING,
+    ),
+]
+LaneOpt = Annotated[
+    float,
+    typer.Option(
+        callback=finite,
+        min=0.01,
+        help="In the ego path within this lateral offset (m).",
+        rich_help_panel=TRACKING,
+    ),
+]
+TtcCautionOpt = Annotated[
+    float,
+    typer.Option(
+        callback=finite, min=0.01, help="Caution below this TTC (s).", rich_help_panel=TRACKING
+    ),
+]
+TtcDangerOpt = Annotated[
+    float,
+    typer.Option(
+        callback=finite, min=0.01, help="Danger below this TTC (s).", rich_help_panel=TRACKING
+    ),
+]
+MinDistanceOpt = Annotated[
+    float,
+    typer.Option(
+        callback=finite,
+        min=0.0,
+        help="Caution for an in-path vehicle nearer than this (m), not receding.",
+        rich_help_panel=TRACKING,
+    ),
+]
+
+# ---------------------------------------------------------------------------------------------
+# Output
+
+SaveLabelsOpt = Annotated[
+    LabelFormat | None,
+    typer.Option(
+        help="Also write per-frame result files: kitti writes OUT/labels/STEM/FRAME.txt in the "
+        "KITTI results format (score as the 16th field), for the devkit or `eval --pred`.",
+        show_default=False,
+        rich_help_panel=OUTPUT,
+    ),
+]
+QuietOpt = Annotated[
+    bool,
+    typer.Option(
+        "--quiet", "-q", help="No progress bar and no summary line.", rich_help_panel=OUTPUT
+    ),
+]
+DebugOpt = Annotated[
+    bool,
+    typer.Option(
+        "--debug",
+        help="Show the full traceback of an error.",
+        show_default=False,
+        rich_help_panel=OUTPUT,
+    ),
+]
