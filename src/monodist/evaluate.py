@@ -8,6 +8,9 @@ files. With a model, the detector runs on the images; AP is computed per class a
 `pred`, a folder of KITTI result files (one `<frame key>.txt` per labelled frame, from monodist
 `detect --save-labels kitti` or any other tool) takes the model's place: the same AP, and the
 distance metrics on the files' own locations (reported as the method "pred"), no model run.
+With `pred_tracks` (tracking layout), MOTChallenge files (one `<seq>.txt` per sequence) are
+scored for tracking alone: MOTA, IDF1 and ID switches of the vehicle group, class-agnostic (MOT
+files carry no class), no detection AP and no distance.
 
 AP rules (monodist.ap): all-point interpolation over every labelled box (no KITTI difficulty
 levels, no minimum height); DontCare regions are ignored; as in the KITTI devkit, a Van is neither
@@ -76,6 +79,7 @@ class EvalConfig:
     data: Path
     model: Path | None = None
     pred: Path | None = None  # KITTI result files instead of a model
+    pred_tracks: Path | None = None  # MOT track files (tracking layout): tracking only
     precision: str = ""  # how the model was chosen, e.g. "fp32 (no VNNI)"
     gt_boxes: bool = False
     distance: str = "fused"
@@ -90,8 +94,9 @@ class EvalConfig:
     fps: float = 10.0  # frame rate of tracking sequences (KITTI: 10 Hz)
 
     def __post_init__(self) -> None:
-        if self.gt_boxes + (self.model is not None) + (self.pred is not None) != 1:
-            raise MonodistError("give one of a model, --pred or --gt-boxes")
+        modes = (self.model, self.pred, self.pred_tracks)
+        if self.gt_boxes + sum(m is not None for m in modes) != 1:
+            raise MonodistError("give one of a model, --pred, --pred-tracks or --gt-boxes")
         if self.pred is not None:  # the files' own distances are scored, under this name
             object.__setattr__(self, "distance", PRED_METHOD)
             object.__setattr__(self, "track", False)
@@ -182,6 +187,39 @@ class EvalResult:
             report |= self.tracking.to_json()
         report["config"] = config
         return report
+
+
+def _evaluate_tracks(config: EvalConfig, layout: str, start: float) -> EvalResult:
+    """`pred_tracks`: MOT files scored on the labelled tracks of the vehicle group."""
+    from monodist.io.mot import mot_files, read_mot
+    from monodist.track.evaluation import TrackingEvaluation
+
+    if layout != "tracking":
+        raise MonodistError("--pred-tracks needs a KITTI tracking folder (label_02/)", config.data)
+    frames = kitti.labelled_frames(config.data)
+    by_seq: dict[str, list[kitti.LabelledFrame]] = {}
+    for frame in frames:
+        by_seq.setdefault(frame.key.rsplit("/", 1)[0], []).append(frame)
+    files = mot_files(config.pred_tracks, list(by_seq))  # type: ignore[arg-type]
+    tracks = {seq: read_mot(path, len(by_seq[seq])) for seq, path in files.items()}
+    groups = (VEHICLE_GROUP,)
+    tracking = TrackingEvaluation(groups, config.fps, config.max_depth_m)
+    no_boxes = (np.zeros(0, np.int64), np.zeros((0, 4), np.float32))
+    for seq, seq_frames in by_seq.items():
+        for frame in seq_frames:
+            number = int(frame.key.rsplit("/", 1)[1])
+            ids, xyxy = tracks[seq].get(number, no_boxes)
+            tracking.add_tracks(frame.key, frame.objects, frame.track_ids or (), ids, xyxy)
+    return EvalResult(
+        config=config,
+        layout=layout,
+        frames=len(frames),
+        seconds=time.perf_counter() - start,
+        groups=groups,
+        samples=DistanceSamples(),
+        n_labelled=dict.fromkeys(groups, 0),
+        tracking=tracking,
+    )
 
 
 def _groups(classes: Sequence[str]) -> tuple[str, ...]:
@@ -290,6 +328,8 @@ def evaluate(
     """
     start = time.perf_counter()
     layout = kitti.find_layout(config.data)
+    if config.pred_tracks is not None:
+        return _evaluate_tracks(config, layout, start)
     frames = kitti.labelled_frames(config.data, need_images=not config.gt_boxes)
     methods: dict[str, DistanceMethod] = {
         name: get_method(name, config.camera_height_m, config.distance_model)

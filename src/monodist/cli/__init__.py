@@ -41,6 +41,7 @@ from monodist.cli.options import (
     Engine,
     LabelFormat,
     Precision,
+    TrackFormat,
 )
 from monodist.errors import MonodistError
 
@@ -53,6 +54,7 @@ __all__ = [
     "Engine",
     "LabelFormat",
     "Precision",
+    "TrackFormat",
     "app",
     "main",
 ]

@@ -45,7 +45,9 @@ from monodist.cli.options import (
     PrecisionOpt,
     QuietOpt,
     SaveLabelsOpt,
+    SaveTracksOpt,
     ThreadsOpt,
+    TrackFormat,
     TrackOpt,
     TtcCautionOpt,
     TtcDangerOpt,
@@ -155,6 +157,7 @@ def detect(
         ),
     ] = False,
     save_labels: SaveLabelsOpt = None,
+    save_tracks: SaveTracksOpt = None,
     quiet: QuietOpt = False,
     debug: DebugOpt = False,
 ) -> None:
@@ -190,6 +193,10 @@ def detect(
             from monodist.io.kitti_results import KittiLabelSink
 
             sinks.append(KittiLabelSink(out / "labels"))
+        if save_tracks is TrackFormat.mot:
+            from monodist.io.mot import MotSink
+
+            sinks.append(MotSink(out / "tracks"))
         model_file, chosen = model_path(model, precision)
         detector = OnnxDetector(
             model_file,

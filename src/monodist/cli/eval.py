@@ -94,6 +94,17 @@ def eval_(
             rich_help_panel=MODEL,
         ),
     ] = None,
+    pred_tracks: Annotated[
+        Path | None,
+        typer.Option(
+            help="Score MOTChallenge track files (SEQ.txt per sequence, from `detect "
+            "--save-tracks mot` or any tracker) on a KITTI tracking folder: MOTA, IDF1 and ID "
+            "switches of the vehicles, class-agnostic; no model run.",
+            file_okay=False,
+            show_default=False,
+            rich_help_panel=MODEL,
+        ),
+    ] = None,
     gt_boxes: Annotated[
         bool,
         typer.Option(
@@ -163,14 +174,16 @@ def eval_(
         from monodist.evaluate import EvalConfig, evaluate
         from monodist.report import full_report
 
-        if gt_boxes + (model is not None) + (pred is not None) > 1:
-            raise MonodistError("give one of --model, --pred and --gt-boxes")
-        no_model = gt_boxes or pred is not None
+        given = (model, pred, pred_tracks)
+        if gt_boxes + sum(v is not None for v in given) > 1:
+            raise MonodistError("give one of --model, --pred, --pred-tracks and --gt-boxes")
+        no_model = gt_boxes or pred is not None or pred_tracks is not None
         model_file, chosen = (None, "") if no_model else model_path(model, precision)
         config = EvalConfig(
             data=data,
             model=model_file,
             pred=pred,
+            pred_tracks=pred_tracks,
             precision=chosen,
             gt_boxes=gt_boxes,
             distance=distance.value,

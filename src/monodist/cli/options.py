@@ -52,6 +52,10 @@ class LabelFormat(StrEnum):
     kitti = "kitti"
 
 
+class TrackFormat(StrEnum):
+    mot = "mot"
+
+
 class Precision(StrEnum):
     """Which shipped model runs: auto picks int8 where the CPU has VNNI and int8 is as accurate
     as fp32 (monodist.cpu)."""
@@ -281,6 +285,16 @@ SaveLabelsOpt = Annotated[
     typer.Option(
         help="Also write per-frame result files: kitti writes OUT/labels/STEM/FRAME.txt in the "
         "KITTI results format (score as the 16th field), for the devkit or `eval --pred`.",
+        show_default=False,
+        rich_help_panel=OUTPUT,
+    ),
+]
+SaveTracksOpt = Annotated[
+    TrackFormat | None,
+    typer.Option(
+        help="Also write the tracks of each video or image sequence: mot writes "
+        "OUT/tracks/STEM.txt in the MOTChallenge format (frame,id,x,y,w,h,conf,-1,-1,-1, "
+        "1-based frames), for MOT tools or `eval --pred-tracks`.",
         show_default=False,
         rich_help_panel=OUTPUT,
     ),

@@ -99,6 +99,27 @@ class TrackingEvaluation:
         }
         return out
 
+    def add_tracks(
+        self,
+        key: str,
+        labelled: Sequence[kitti.KittiObject],
+        track_ids: Sequence[int],
+        hyp_ids: np.ndarray,
+        hyp_xyxy: np.ndarray,
+    ) -> None:
+        """One frame of a tracker's own output (a MOT file: ids and boxes, no class and no
+        distance): MOTA / IDF1 for every group, each scored against all the boxes."""
+        seq = key.rsplit("/", 1)[0]
+        for group in self.groups:
+            members = group_members(group)
+            gt = [i for i, o in enumerate(labelled) if o.type in members]
+            self.acc[group].update(
+                [(seq, track_ids[i]) for i in gt],
+                np.array([labelled[i].bbox for i in gt]).reshape(-1, 4),
+                [(seq, int(t)) for t in hyp_ids],
+                hyp_xyxy,
+            )
+
     def _select(self, group: str, table: list) -> np.ndarray:
         members = group_members(group)
         rows = [r[1:] for r in table if r[0] in members]
