@@ -284,7 +284,7 @@ def test_model_and_gt_boxes_together(tmp_path: Path) -> None:
 
 
 def test_config_needs_one_mode() -> None:
-    with pytest.raises(MonodistError, match="one of a model, --pred or --gt-boxes"):
+    with pytest.raises(MonodistError, match="one of a model, --pred, --pred-tracks or --gt-boxes"):
         EvalConfig(FIXTURE)
 
 

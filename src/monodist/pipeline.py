@@ -21,7 +21,11 @@ What can go wrong, and what happens:
 - An output cannot be written (disk full, no permission): `OutputError` stops the run; the
   CSV keeps every frame flushed before it.
 - Ctrl-C: the sinks are closed (the CSV holds every finished frame, videos are finalised) and
-  the summary says the run was interrupted (exit code 130).
+  the summary says the run was interrupted (exit code 130). It is how a live source (a camera,
+  a stream) is normally stopped: its reader thread is stopped and its capture released too.
+- A live stream is lost: it reconnects a few times (warning lines), then fails like a bad
+  source, keeping its frames. With realtime, frames that arrived while another was processed
+  are dropped on purpose: the summary counts them, the exit code does not change.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ from monodist.names import printable
 
 if TYPE_CHECKING:
     from monodist.camera import CalibrationSource
+    from monodist.io.live import LiveOptions
     from monodist.track.stage import TrackingOptions
 
 _log = logging.getLogger(__name__)
@@ -70,6 +75,7 @@ class SourceReport:
     cut_short: str = ""  # reason, e.g. "decoded 10 of 20 frames"; empty if it played in full
     error: str = ""  # the one-line error; empty if it did not fail
     skipped: list[str] = field(default_factory=list)  # frames that could not be decoded
+    dropped: int = 0  # live frames replaced by newer ones before processing (realtime)
 
 
 @dataclass
@@ -106,6 +112,10 @@ class RunSummary:
         return [frame for s in self.sources for frame in s.skipped]
 
     @property
+    def dropped(self) -> int:
+        return sum(s.dropped for s in self.sources)
+
+    @property
     def exit_code(self) -> int:
         """130 interrupted, 2 every source failed before a frame, 1 some failed or some frames
         were skipped, else 0."""
@@ -127,6 +137,8 @@ class RunSummary:
             text += f"; {len(self.cut_short)} cut short: {cut}"
         if self.skipped:
             text += f"; {len(self.skipped)} skipped (cannot be decoded): {few(self.skipped)}"
+        if self.dropped:
+            text += f"; {self.dropped} dropped (--realtime)"
         if self.failed:
             text += f"; {len(self.failed)} failed: {', '.join(s.name for s in self.failed)}"
         if self.outputs:
@@ -181,13 +193,15 @@ def run(
     max_frames: int | None = None,
     max_pixels: int | None = MAX_PIXELS,
     tracking: TrackingOptions | None = None,
+    live: LiveOptions | None = None,
 ) -> RunSummary:
     """Detect and measure every frame of every source, feeding the results to `sinks`.
 
     sources: paths as given on the command line (opened here with `fps`, `vid_stride`,
     `max_frames`, `max_pixels`) or FrameSource objects. The sinks are entered and closed
     here. tracking: track boxes through each video and image sequence (not single images),
-    with a fresh tracker per source; None leaves the track fields empty. Raises
+    with a fresh tracker per source; None leaves the track fields empty. live: how cameras and
+    streams are read (realtime, reconnects; `monodist.io.live.LiveOptions`). Raises
     MonodistError only when the calibration fails on the run's first frame (before any output);
     every other input problem is recorded per source in the returned summary (see the module
     docstring).
@@ -216,6 +230,7 @@ def run(
                             vid_stride=vid_stride,
                             max_frames=max_frames,
                             max_pixels=max_pixels,
+                            live=live,
                         )
                     report.kind = source.kind
                     report.stem = unique_stem(source.stem, used_stems)
@@ -263,11 +278,13 @@ def _run_source(
             if bar is not None:
                 bar.update(1)
     finally:
+        source.close()  # a live source: stop its reader thread, release the capture
         for sink in stages.sinks:
             sink.end_source()
         if bar is not None:
             bar.close()
         report.skipped = list(source.skipped)
+        report.dropped = source.dropped
         if source.cut_short:
             report.cut_short = source.cut_reason or "ended early"
 

@@ -43,7 +43,7 @@ STATUSES = ("done", "partial", "failed", "skipped")  # every status a manifest l
 _FIELD_TYPES = {
     "kind": "str", "error": "str", "calib": "str|None", "model": "str", "precision": "str",
     "cpu": "str", "size": "int|None", "mtime": "number|None", "frames": "int", "boxes": "int",
-    "skipped_frames": "int", "skipped": "list[str]", "collision_warnings": "int",
+    "skipped_frames": "int", "skipped": "list[str]", "collision_warnings": "int", "events": "int",
     "seconds": "number", "closest_vehicle_m": "number|None", "min_ttc_s": "number|None",
     "warnings": "list[str]", "outputs": "list[str]",
 }  # fmt: skip

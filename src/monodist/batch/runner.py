@@ -4,7 +4,8 @@
     todo = inputs not done (or changed) in DIR/manifest.jsonl
     for result in engine(todo):                   # local processes or Ray, finishing order
         append its manifest line                  # only now: its outputs are complete
-    write DIR/summary.csv; print the failed inputs
+    write DIR/summary.csv (and DIR/events.csv, the index of every input's events); print the
+    failed inputs
 
 Exit status: 0 all inputs done, 1 some failed or partial (finished with frames that could not
 be decoded), 130 interrupted (the unfinished inputs are redone by --resume). Paths in the
@@ -25,6 +26,7 @@ from monodist.batch.manifest import COMPLETE, ManifestWriter, read_manifest, wri
 from monodist.batch.task import DetectOptions, InputResult, InputTask
 from monodist.cpu import cpu_features
 from monodist.errors import MonodistError
+from monodist.io.events import EVENTS_CSV, write_index
 from monodist.names import printable
 
 
@@ -178,8 +180,25 @@ def run_batch(config: BatchConfig) -> BatchSummary:
                 bar.close()
     summary.entries = [by_rel[i.rel] for i in found.inputs if i.rel in by_rel]
     write_summary(out, summary.entries)
+    if config.options.events and config.options.tracking is not None:
+        write_index(out / EVENTS_CSV, _event_files(found.inputs, by_rel, out))
     summary.seconds = time.perf_counter() - start
     return summary
+
+
+def _event_files(
+    inputs: list[BatchInput], by_rel: dict[str, dict], out: Path
+) -> list[tuple[str, Path]]:
+    """(output folder relative to out, its events.csv) of each input with events, in discovery
+    order; a skipped input's are those of the run that did it."""
+    files = []
+    for item in inputs:
+        entry = by_rel.get(item.rel)
+        prefix = "" if item.rel == "." else printable(item.rel)
+        name = f"{prefix}/{EVENTS_CSV}" if prefix else EVENTS_CSV
+        if entry is not None and name in entry.get("outputs", []):
+            files.append((prefix, Path(_task(item, out).out_dir) / EVENTS_CSV))
+    return files
 
 
 def _unchanged(prev: dict, item: BatchInput) -> bool:

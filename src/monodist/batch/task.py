@@ -6,7 +6,8 @@ when they are complete: each is written under a temporary name (`.partial`) and 
 end, so a killed run leaves no file under a final name that is not whole. It never raises for a
 bad input: the result says `failed` with a one-line reason. An input some of whose frames could
 not be decoded keeps the others' outputs and says `partial`, with the skipped frames counted and
-the first few named.
+the first few named. An input with collision-warning events (monodist.io.events) also gets its
+events.csv and events/ folder; one without gets neither (the run's OUT/events.csv indexes all).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,6 +31,9 @@ from monodist.io.sinks import FrameResult, Sink
 from monodist.io.sources import MAX_PIXELS
 from monodist.names import printable
 from monodist.track.stage import TrackingOptions
+
+if TYPE_CHECKING:
+    from monodist.io.events import EventSink
 
 # Classes whose nearest box is the summary's "closest vehicle" (KITTI and COCO names).
 VEHICLE_NAMES = frozenset({"car", "van", "truck", "bus"})
@@ -59,6 +64,7 @@ class DetectOptions:
     save_labels: str | None = None  # "kitti": OUT/<input>/labels/<stem>/<frame>.txt
     threads: int = 1  # onnxruntime intra-op threads per worker
     tracking: TrackingOptions | None = None
+    events: bool = True  # with tracking: OUT/<input>/events.csv and events/ (monodist.io.events)
 
 
 @dataclass(frozen=True)
@@ -86,6 +92,7 @@ class InputResult:
     seconds: float = 0.0
     closest_vehicle_m: float | None = None
     collision_warnings: int = 0  # a track entering caution or danger
+    events: int = 0  # rows of the input's events.csv (warning or near in-path episodes)
     min_ttc_s: float | None = None  # of in-path vehicles
     warnings: list[str] = field(default_factory=list)
     outputs: list[str] = field(default_factory=list)
@@ -137,6 +144,33 @@ class _Stats(Sink):
             self._unreported = 0
 
 
+@dataclass(frozen=True)
+class _Partials:
+    """The temporary names an input's outputs are written under, renamed by `_publish`.
+
+    They carry the process id: a worker orphaned by a killed run may still be writing its own,
+    and must not share a file with the run that resumes."""
+
+    csv: Path
+    video: Path  # folders: the sinks write files inside
+    labels: Path
+    events_csv: Path
+    events: Path
+
+    @classmethod
+    def under(cls, out_dir: Path) -> _Partials:
+        tag = f".{os.getpid()}{PARTIAL}"
+        names = ("detections.csv", "video", "labels", "events.csv", "events")
+        return cls(*(out_dir / (name + tag) for name in names))
+
+    def discard(self) -> None:
+        """Remove whatever was not published."""
+        for file in (self.csv, self.events_csv):
+            file.unlink(missing_ok=True)
+        for folder in (self.video, self.labels, self.events):
+            shutil.rmtree(folder, ignore_errors=True)
+
+
 @functools.lru_cache(maxsize=2)
 def _stages(options: DetectOptions) -> tuple:
     """(detector, distance method) of a worker process, made once per process and options."""
@@ -165,16 +199,11 @@ def process_input(
     start = time.perf_counter()
     result = InputResult(rel=task.rel, status="failed")
     out_dir = Path(task.out_dir)
-    # Temporary names carry the process id: a worker orphaned by a killed run may still be
-    # writing its own, and must not share a file with the run that resumes.
-    tag = f".{os.getpid()}{PARTIAL}"
     _remove_stale(out_dir)
-    tmp_csv = out_dir / ("detections.csv" + tag)
-    tmp_video = out_dir / ("video" + tag)  # folders: the sinks write files inside
-    tmp_labels = out_dir / ("labels" + tag)
+    partials = _Partials.under(out_dir)
     try:
         with _captured_warnings(result.warnings):
-            _run(task, options, report, result, tmp_csv, (tmp_video, tmp_labels))
+            _run(task, options, report, result, partials)
     except MonodistError as error:
         result.error = _reason(str(error), task)
     except Exception as error:  # one bad input never stops the run; say what it was
@@ -182,10 +211,7 @@ def process_input(
         result.error = f"{type(error).__name__}: {error} ({Path(last.filename).name}:{last.lineno})"
     finally:
         result.seconds = time.perf_counter() - start
-        if result.status != "done":
-            tmp_csv.unlink(missing_ok=True)
-        shutil.rmtree(tmp_video, ignore_errors=True)
-        shutil.rmtree(tmp_labels, ignore_errors=True)
+        partials.discard()
     return result
 
 
@@ -225,8 +251,7 @@ def _run(
     options: DetectOptions,
     report: Callable[[int], None] | None,
     result: InputResult,
-    tmp_csv: Path,
-    tmp_dirs: tuple[Path, Path],
+    partials: _Partials,
 ) -> None:
     from monodist import pipeline
     from monodist.camera import CalibrationSource
@@ -254,13 +279,16 @@ def _run(
     source.name = task.rel  # the CSV's source column: the same on every machine
     source.stem = Path(task.rel).name if task.rel != "." else "root"
     stats = _Stats(report)
-    sinks: list[Sink] = [CsvSink(tmp_csv), stats]
+    sinks: list[Sink] = [CsvSink(partials.csv), stats]
     if options.save_video:
-        sinks.append(VideoSink(tmp_dirs[0]))
+        sinks.append(VideoSink(partials.video))
     if options.save_labels == "kitti":
         from monodist.io.kitti_results import KittiLabelSink
 
-        sinks.append(KittiLabelSink(tmp_dirs[1]))
+        sinks.append(KittiLabelSink(partials.labels))
+    events = _event_sink(options, partials)
+    if events is not None:
+        sinks.append(events)
     summary = pipeline.run(
         [source], detector, calibration, method, sinks, progress=False, tracking=options.tracking
     )
@@ -280,7 +308,8 @@ def _run(
     result.closest_vehicle_m = _rounded(stats.closest)
     result.min_ttc_s = _rounded(stats.min_ttc)
     result.collision_warnings = stats.warnings
-    _publish(tmp_csv, *tmp_dirs, result)
+    result.events = 0 if events is None else events.events
+    _publish(partials, result, events_on=events is not None)
     if source_report.cut_short:
         result.status = "failed"
         result.error = f"video ends early ({source_report.cut_short}); its frames are kept"
@@ -312,28 +341,61 @@ def _remove_stale(out_dir: Path) -> None:
                 stale.unlink(missing_ok=True)
 
 
-def _publish(tmp_csv: Path, tmp_video: Path, tmp_labels: Path, result: InputResult) -> None:
+def _event_sink(options: DetectOptions, partials: _Partials) -> EventSink | None:
+    """The input's events sink, or None without tracking or with --no-events."""
+    if options.tracking is None or not options.events:
+        return None
+    from monodist.io.events import EventSink
+
+    return EventSink(partials.events_csv, partials.events, warning=options.tracking.warning)
+
+
+def _publish(partials: _Partials, result: InputResult, *, events_on: bool) -> None:
     """Rename the finished outputs to their final names (each rename is atomic; an earlier
     run's labels folder is removed first)."""
-    if tmp_labels.is_dir():
-        final_labels = tmp_labels.parent / "labels"
+    out_dir = partials.csv.parent
+    if partials.labels.is_dir():
+        final_labels = out_dir / "labels"
         shutil.rmtree(final_labels, ignore_errors=True)
-        os.replace(tmp_labels, final_labels)
+        os.replace(partials.labels, final_labels)
         result.outputs.append(final_labels.name)
-    final_csv = tmp_csv.parent / "detections.csv"
-    if not tmp_csv.exists():  # no frame had a box: still write the header-only CSV
+    final_csv = out_dir / "detections.csv"
+    if not partials.csv.exists():  # no frame had a box: still write the header-only CSV
         from monodist.io.sinks import CSV_HEADER
 
-        tmp_csv.parent.mkdir(parents=True, exist_ok=True)
-        tmp_csv.write_text(",".join(CSV_HEADER) + "\n", encoding="utf-8")
-    _fsync(tmp_csv)
-    os.replace(tmp_csv, final_csv)
+        partials.csv.parent.mkdir(parents=True, exist_ok=True)
+        partials.csv.write_text(",".join(CSV_HEADER) + "\n", encoding="utf-8")
+    _fsync(partials.csv)
+    os.replace(partials.csv, final_csv)
     result.outputs.append(final_csv.name)
-    for video in sorted(tmp_video.glob("*.mp4")) if tmp_video.is_dir() else []:
-        final_video = tmp_csv.parent / "annotated.mp4"
+    if events_on:
+        _publish_events(partials, result)
+    for video in sorted(partials.video.glob("*.mp4")) if partials.video.is_dir() else []:
+        final_video = out_dir / "annotated.mp4"
         _fsync(video)
         os.replace(video, final_video)
         result.outputs.append(final_video.name)
+
+
+def _publish_events(partials: _Partials, result: InputResult) -> None:
+    """events.csv and events/ when the input had events; an earlier run's are removed either
+    way, so a redone input never keeps thumbnails of events it no longer has."""
+    from monodist.io.events import EVENTS_CSV, EVENTS_DIR
+
+    out_dir = partials.csv.parent
+    shutil.rmtree(out_dir / EVENTS_DIR, ignore_errors=True)
+    (out_dir / EVENTS_CSV).unlink(missing_ok=True)
+    if not result.events:
+        return
+    if partials.events.is_dir():
+        for file in partials.events.iterdir():
+            _fsync(file)
+        os.replace(partials.events, out_dir / EVENTS_DIR)
+    _fsync(partials.events_csv)
+    os.replace(partials.events_csv, out_dir / EVENTS_CSV)
+    result.outputs.append(EVENTS_CSV)
+    if (out_dir / EVENTS_DIR).is_dir():
+        result.outputs.append(EVENTS_DIR)
 
 
 def _fsync(path: Path) -> None:

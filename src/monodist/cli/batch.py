@@ -32,6 +32,7 @@ from monodist.cli.options import (
     DistanceName,
     DistanceOpt,
     Engine,
+    EventsOpt,
     FpsOpt,
     ImgszOpt,
     IouOpt,
@@ -144,15 +145,17 @@ def batch(
         ),
     ] = False,
     save_labels: SaveLabelsOpt = None,
+    events: EventsOpt = None,
     quiet: QuietOpt = False,
     debug: DebugOpt = False,
 ) -> None:
     """Run detect over a whole archive: resumable, in parallel, optionally on Ray.
 
     Writes OUT/<input>/detections.csv per video or image folder, OUT/manifest.jsonl (one
-    line per finished input) and OUT/summary.csv. Exit status: 0 all done, 1 some input
-    failed or is partial (frames that cannot be decoded), 2 bad arguments, 130 interrupted
-    (finish with --resume).
+    line per finished input) and OUT/summary.csv; with tracking, OUT/events.csv (the warning
+    episodes of every input; thumbnails in OUT/<input>/events/). Exit status: 0 all done, 1
+    some input failed or is partial (frames that cannot be decoded), 2 bad arguments, 130
+    interrupted (finish with --resume).
     """
     debug = wants_debug(ctx, debug)
     with user_errors(debug), cli_logging(debug):
@@ -161,6 +164,7 @@ def batch(
         from monodist.batch.runner import BatchConfig, default_workers, run_batch
         from monodist.batch.task import DetectOptions
         from monodist.detector import read_names_file
+        from monodist.io.events import resolve_events
 
         if not fps > 0:
             raise MonodistError(f"--fps must be a positive number, got {fps:g}")
@@ -169,6 +173,7 @@ def batch(
             from monodist.distance import get_method
 
             get_method(distance.value, camera_height, distance_model)
+        tracking = tracking_options(track, lane_half_width, ttc_caution, ttc_danger, min_distance)
         cores = default_workers()
         n_workers = workers or cores
         split = split_classes(classes)
@@ -192,9 +197,8 @@ def batch(
             save_video=save_video,
             save_labels=None if save_labels is None else save_labels.value,
             threads=threads or max(1, cores // n_workers),
-            tracking=tracking_options(
-                track, lane_half_width, ttc_caution, ttc_danger, min_distance
-            ),
+            tracking=tracking,
+            events=resolve_events(events, tracking is not None),
         )
         if calib is not None:
             from monodist.camera import load_calib

@@ -1,9 +1,9 @@
-"""`monodist detect`: boxes and distances for images, image folders and videos."""
+"""`monodist detect`: boxes and distances for images, image folders, videos and live streams."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -31,6 +31,7 @@ from monodist.cli.options import (
     DistanceModelOpt,
     DistanceName,
     DistanceOpt,
+    EventsOpt,
     FpsOpt,
     ImgszOpt,
     IouOpt,
@@ -44,6 +45,8 @@ from monodist.cli.options import (
     Precision,
     PrecisionOpt,
     QuietOpt,
+    RealtimeOpt,
+    ReconnectOpt,
     SaveLabelsOpt,
     SaveTracksOpt,
     ThreadsOpt,
@@ -56,13 +59,18 @@ from monodist.cli.options import (
 )
 from monodist.errors import MonodistError
 
+if TYPE_CHECKING:
+    from monodist.io.events import EventSink
+    from monodist.track.stage import TrackingOptions
+
 
 def detect(
     ctx: typer.Context,
     sources: Annotated[
         list[str],
         typer.Argument(
-            help="Images, folders of images (a sequence), globs ('frames/*.png') or videos.",
+            help="Images, folders of images (a sequence), globs ('frames/*.png'), videos, "
+            "camera indices (0), stream URLs (rtsp://, http://) or - (a video on stdin).",
             show_default=False,
         ),
     ],
@@ -71,6 +79,8 @@ def detect(
     vid_stride: VidStrideOpt = 1,
     max_frames: MaxFramesOpt = None,
     max_megapixels: MaxMegapixelsOpt = 100.0,
+    realtime: RealtimeOpt = False,
+    reconnect: ReconnectOpt = 5,
     # Camera
     calib: Annotated[
         Path | None,
@@ -158,13 +168,15 @@ def detect(
     ] = False,
     save_labels: SaveLabelsOpt = None,
     save_tracks: SaveTracksOpt = None,
+    events: EventsOpt = None,
     quiet: QuietOpt = False,
     debug: DebugOpt = False,
 ) -> None:
-    """Detect vehicles and estimate their distance in images, image folders and videos.
+    """Detect vehicles and estimate their distance in images, folders, videos and live streams.
 
     Writes OUT/detections.csv (one row per box), OUT/frames/STEM/FRAME.jpg (annotated)
-    and, with --save-video, OUT/STEM.mp4 (STEM: the source's file or folder name).
+    and, with --save-video, OUT/STEM.mp4 (STEM: the source's file or folder name); with
+    tracking, OUT/events.csv and OUT/events/ (warning episodes, thumbnails, timelines).
     Exit status: 0 done, 1 some source failed or some frames could not be decoded (each is
     named; the others are kept), 2 bad input (nothing processed), 130 interrupted.
     """
@@ -176,6 +188,7 @@ def detect(
         from monodist.camera import CalibrationSource
         from monodist.detector import OnnxDetector, read_names_file
         from monodist.distance import get_method
+        from monodist.io.live import LiveOptions
         from monodist.io.sinks import CsvSink, FrameSink, Sink, VideoSink
 
         if not fps > 0:
@@ -183,6 +196,7 @@ def detect(
         calibration = CalibrationSource.from_options(calib, camera, fx, fy, cx, cy, hfov)
         check_distance_model(distance.value, distance_model)
         method = get_method(distance.value, camera_height, distance_model)
+        tracking = tracking_options(track, lane_half_width, ttc_caution, ttc_danger, min_distance)
         # Sinks write nothing until the first frame is done; VideoSink checks for PyAV now.
         sinks: list[Sink] = [CsvSink(out / "detections.csv")]
         if not no_frames:
@@ -197,6 +211,9 @@ def detect(
             from monodist.io.mot import MotSink
 
             sinks.append(MotSink(out / "tracks"))
+        event_sink = _event_sink(events, tracking, out)
+        if event_sink is not None:
+            sinks.append(event_sink)
         model_file, chosen = model_path(model, precision)
         detector = OnnxDetector(
             model_file,
@@ -208,7 +225,6 @@ def detect(
             threads=threads,
             device=device.value,
         )
-        tracking = tracking_options(track, lane_half_width, ttc_caution, ttc_danger, min_distance)
         summary = pipeline.run(
             sources,
             detector,
@@ -221,9 +237,28 @@ def detect(
             max_frames=max_frames,
             max_pixels=max_pixels(max_megapixels),
             tracking=tracking,
+            live=LiveOptions(realtime=realtime, reconnects=reconnect),
         )
         if summary.frames == 0 and summary.failed and not summary.interrupted:
             raise typer.Exit(summary.exit_code)  # each failure has been printed already
         if not quiet or summary.interrupted:
-            typer.echo(f"{summary.line()}; model {model_file.name}, {chosen}")
+            typer.echo(
+                f"{summary.line()}{_events_note(event_sink)}; model {model_file.name}, {chosen}"
+            )
         raise typer.Exit(summary.exit_code)
+
+
+def _event_sink(flag: bool | None, tracking: TrackingOptions | None, out: Path) -> EventSink | None:
+    """The sink of OUT/events.csv, or None with --no-events or --no-track."""
+    from monodist.io.events import EVENTS_CSV, EventSink, resolve_events
+
+    if not resolve_events(flag, tracking is not None) or tracking is None:
+        return None
+    return EventSink(out / EVENTS_CSV, warning=tracking.warning)
+
+
+def _events_note(sink: EventSink | None) -> str:
+    """'; 2 events' for the summary line, when some source was tracked for events."""
+    if sink is None or not sink.tracked:
+        return ""
+    return f"; {sink.events} event{'s' * (sink.events != 1)}"

@@ -124,6 +124,25 @@ MaxMegapixelsOpt = Annotated[
         rich_help_panel=INPUT,
     ),
 ]
+RealtimeOpt = Annotated[
+    bool,
+    typer.Option(
+        "--realtime",
+        help="Live sources (camera, stream, -): process only the newest frame, dropping those "
+        "that arrive while one is processed, so latency stays bounded (the summary counts "
+        "them). Default: every frame, in order.",
+        rich_help_panel=INPUT,
+    ),
+]
+ReconnectOpt = Annotated[
+    int,
+    typer.Option(
+        min=0,
+        help="Live sources: reconnect a lost stream up to N times (waiting 0.5 s, doubling up "
+        "to 8 s) before it fails. 0: fail at once.",
+        rich_help_panel=INPUT,
+    ),
+]
 
 # ---------------------------------------------------------------------------------------------
 # Camera
@@ -295,6 +314,18 @@ SaveTracksOpt = Annotated[
         help="Also write the tracks of each video or image sequence: mot writes "
         "OUT/tracks/STEM.txt in the MOTChallenge format (frame,id,x,y,w,h,conf,-1,-1,-1, "
         "1-based frames), for MOT tools or `eval --pred-tracks`.",
+        show_default=False,
+        rich_help_panel=OUTPUT,
+    ),
+]
+EventsOpt = Annotated[
+    bool | None,
+    typer.Option(
+        "--events/--no-events",
+        help="Write OUT/events.csv: one row per episode of a collision warning or of an in-path "
+        "vehicle nearer than --min-distance, with a thumbnail of its worst frame (in events/) "
+        "and a timeline PNG per video with a warning (needs matplotlib). Needs tracking. "
+        "Default: on when tracking.",
         show_default=False,
         rich_help_panel=OUTPUT,
     ),

@@ -1,4 +1,4 @@
-"""Frame sources: images, image sequences (folders, globs) and video files, streamed.
+"""Frame sources: images, image sequences (folders, globs), video files and live streams.
 
 Every source yields `Frame`s one at a time, so memory stays flat however long the video is.
 A folder or glob is an image *sequence*: a video at `fps` frames per second (10 by default,
@@ -20,6 +20,9 @@ reports `cut_short`.
 Images are refused above `max_pixels` (100 megapixels by default) from their header, before a
 byte is decoded: a 30,000 x 30,000 PNG of under 1 MB would take 2.7 GB to decode. Videos are
 refused the same way from their frame size.
+
+Live sources (a camera index, a stream URL, `-` for stdin) are `monodist.io.live.LiveSource`,
+opened here too: see that module.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ from monodist.names import printable
 
 if TYPE_CHECKING:
     import cv2
+
+    from monodist.io.live import LiveOptions
 
 _log = logging.getLogger(__name__)
 
@@ -146,11 +151,13 @@ class FrameSource:
     """Base of all sources: names, rates and the bookkeeping the run summary reports.
 
     name: the path as given. stem: a short name for output files. kind: "image", "images"
-    (folder or glob) or "video". fps: frames per second of the original sequence. max_pixels:
-    the largest frame decoded (None: no limit). After iteration: `frames_read` (frames yielded),
-    `skipped` (the frames that could not be decoded: file paths, or "<video> frame N", as
-    `printable` text),
-    `cut_short` (the source ended before it said it would) and `cut_reason`.
+    (folder or glob), "video" or "live" (camera, stream, stdin). fps: frames per second of the
+    original sequence. max_pixels: the largest frame decoded (None: no limit). After iteration:
+    `frames_read` (frames yielded), `skipped` (the frames that could not be decoded: file paths,
+    or "<video> frame N", as `printable` text), `cut_short` (the source ended before it said it
+    would) and `cut_reason`, `dropped` (live sources with realtime: frames replaced by newer
+    ones before they were processed). `close()` releases what the source holds (a live source's
+    reader thread and capture); the pipeline calls it when a source is done.
     """
 
     kind = "image"
@@ -178,6 +185,7 @@ class FrameSource:
         self.skipped: list[str] = []
         self.cut_short = False
         self.cut_reason = ""
+        self.dropped = 0
 
     @property
     def output_fps(self) -> float:
@@ -204,6 +212,9 @@ class FrameSource:
 
     def __iter__(self) -> Iterator[Frame]:
         raise NotImplementedError
+
+    def close(self) -> None:
+        """Release what the source holds; files are opened and closed by iteration itself."""
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r}, fps={self.fps:g})"
@@ -422,14 +433,18 @@ def open_source(
     vid_stride: int = 1,
     max_frames: int | None = None,
     max_pixels: int | None = MAX_PIXELS,
+    live: LiveOptions | None = None,
 ) -> FrameSource:
-    """The source for one command-line argument: an image, a folder, a glob or a video.
+    """The source for one command-line argument: an image, a folder, a glob, a video, or (a
+    string only) a live stream: a camera index `0` that is not an existing path, an
+    `rtsp://` / `rtmp://` / `http(s)://` URL, or `-` for a video stream on stdin.
 
-    fps: the rate of image sequences, and the fallback for videos whose header has none.
+    fps: the rate of image sequences, and the fallback for videos and streams that have none.
     vid_stride: keep every N-th frame. max_frames: stop each source after this many frames.
-    max_pixels: refuse larger frames (None: no limit).
+    max_pixels: refuse larger frames (None: no limit). live: how live sources are read
+    (realtime, reconnects; `monodist.io.live.LiveOptions`, its defaults when None).
     Raises MonodistError (naming the path) for a missing path, an unknown extension, a folder
-    or glob without images, or a video that does not open.
+    or glob without images, a video that does not open, or a stream or camera that does not.
     """
     if not (math.isfinite(fps) and fps > 0):
         raise MonodistError(f"--fps must be a positive number, got {fps:g}")
@@ -441,6 +456,10 @@ def open_source(
         raise MonodistError(f"--max-megapixels must be above 0, got {max_pixels / 1e6:g}")
     name = str(spec)
     options = {"vid_stride": vid_stride, "max_frames": max_frames, "max_pixels": max_pixels}
+    from monodist.io.live import LiveSource, is_live  # live imports this module
+
+    if is_live(spec):
+        return LiveSource(str(spec), fallback_fps=fps, live=live, **options)
     path = Path(spec).expanduser()
     if not path.exists() and glob.has_magic(name):
         files = _image_files([Path(p) for p in glob.glob(str(path), recursive=True)])
