@@ -482,22 +482,31 @@ def test_ctrl_c_on_a_live_stream_finalises_outputs(serve, tmp_path: Path, model:
     pytest.importorskip("av")
     server = serve(interval=0.02)
     out = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "monodist", "detect", server.url, "--hfov", "60", "--model",
-         str(model), "--out", str(out), "--save-video", "--no-frames", "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )  # fmt: skip
-    csv_path = out / "detections.csv"
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and proc.poll() is None:
-        if csv_path.is_file() and len(csv_path.read_text().splitlines()) > 6:
-            break
-        time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=30)
-    assert proc.returncode == 130, stderr.decode()
-    assert stdout.decode().startswith("interrupted: ")
-    frames = int(stdout.decode().split(" frame")[0].split()[-1])
+    # Output to files, not pipes: a pipe nobody reads while we wait could fill and stall the
+    # child in a write, which would look like a hang on Ctrl-C.
+    log_out, log_err = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    with log_out.open("wb") as stdout_file, log_err.open("wb") as stderr_file:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "monodist", "detect", server.url, "--hfov", "60", "--model",
+             str(model), "--out", str(out), "--save-video", "--no-frames", "--quiet"],
+            stdout=stdout_file, stderr=stderr_file, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )  # fmt: skip
+        csv_path = out / "detections.csv"
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            if csv_path.is_file() and len(csv_path.read_text().splitlines()) > 6:
+                break
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            pytest.fail(f"no exit 60 s after SIGINT; stderr: {log_err.read_text()[-2000:]}")
+    stdout, stderr = log_out.read_text(), log_err.read_text()
+    assert proc.returncode == 130, stderr
+    assert stdout.startswith("interrupted: ")
+    frames = int(stdout.split(" frame")[0].split()[-1])
     assert frames >= 2  # 3 in the CSV; the signal may land while later sinks write the third
     cap = cv2.VideoCapture(str(out / "stream.mp4"))  # finalised: it opens and plays
     assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) >= frames - 1

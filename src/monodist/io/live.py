@@ -494,8 +494,8 @@ class LiveSource(FrameSource):
     def close(self) -> None:
         """Stop the reader thread and release the capture (idempotent, never raises).
 
-        The thread is a daemon and is given a moment to finish its current read; one blocked
-        on a silent network closes the capture itself when its read times out."""
+        The thread is a daemon and is given its read timeout to finish the current read, so a
+        Ctrl-C on a silent stream may take that long."""
         self._stop_reading()
         if self._reader is not None:
             reader, self._reader = self._reader, None
@@ -506,7 +506,9 @@ class LiveSource(FrameSource):
         if running is not None:
             thread, stop, buffer = running
             stop.set()
-            thread.join(timeout=1.0)
+            # Wait out the current read (it ends within the read timeout): a daemon thread still
+            # inside PyAV when the interpreter exits would race the container's teardown.
+            thread.join(timeout=self.options.timeout_s + 1.0)
             self.dropped = buffer.dropped
 
     # -- the reader thread ----------------------------------------------------------------
