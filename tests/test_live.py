@@ -477,6 +477,12 @@ def test_without_pyav_the_error_says_how_to_install(monkeypatch: pytest.MonkeyPa
         open_source(f"http://127.0.0.1:{closed_port()}/x")
 
 
+def _default_sigint() -> None:
+    # A shell without job control (CI, nohup ... &) starts jobs with SIGINT ignored, and Python
+    # keeps an inherited SIG_IGN (no KeyboardInterrupt): give the child the terminal's default.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGINT to a child process")
 def test_ctrl_c_on_a_live_stream_finalises_outputs(serve, tmp_path: Path, model: Path) -> None:
     pytest.importorskip("av")
@@ -490,6 +496,7 @@ def test_ctrl_c_on_a_live_stream_finalises_outputs(serve, tmp_path: Path, model:
             [sys.executable, "-m", "monodist", "detect", server.url, "--hfov", "60", "--model",
              str(model), "--out", str(out), "--save-video", "--no-frames", "--quiet"],
             stdout=stdout_file, stderr=stderr_file, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            preexec_fn=_default_sigint,
         )  # fmt: skip
         csv_path = out / "detections.csv"
         deadline = time.monotonic() + 60
