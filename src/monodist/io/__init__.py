@@ -1,5 +1,9 @@
-"""Where frames come from (images, folders, globs, videos) and where results go (CSV, frames,
-videos). See `monodist.io.sources` and `monodist.io.sinks`."""
+"""Where frames come from and where results go.
+
+sources (images, folders, globs, videos), live (cameras, stream URLs, stdin), imageheader (sizes
+before decoding); sinks (CSV, frames, videos), kitti_results (KITTI result files, read and
+written), mot (MOTChallenge tracks), events (the event index). The common names are re-exported
+here; the others are imported from their modules, so importing this package stays light."""
 
 from monodist.io.sinks import (
     CSV_COLUMNS,
