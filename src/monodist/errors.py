@@ -9,6 +9,8 @@ UTF-8 still prints.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 
 from monodist.names import printable
@@ -30,3 +32,13 @@ class OutputError(MonodistError):
     Unlike a bad input, which costs only itself, this stops the run: every later frame would fail
     the same way. What was written before stays (the CSV is flushed frame by frame).
     """
+
+
+@contextlib.contextmanager
+def writing(path: str | Path) -> Iterator[None]:
+    """Any OSError inside the block as OutputError("cannot write: <reason>") naming `path`: the
+    one line every output gives for a full disk or a folder it may not write."""
+    try:
+        yield
+    except OSError as e:
+        raise OutputError(f"cannot write: {e.strerror or e}", path=path) from None

@@ -46,7 +46,7 @@ import numpy as np
 
 from monodist.annotate import WARNING_COLORS, BoxAnnotator
 from monodist.detections import Detections
-from monodist.errors import MonodistError, OutputError
+from monodist.errors import MonodistError, writing
 from monodist.io.sinks import FrameResult, Sink
 from monodist.names import printable
 from monodist.track.warning import LEVELS, WarningConfig
@@ -221,10 +221,8 @@ def _rgb(bgr: tuple[int, int, int]) -> tuple[float, float, float]:
 
 
 def _write_bytes(path: Path, data: bytes) -> None:
-    try:
+    with writing(path):
         path.write_bytes(data)
-    except OSError as e:
-        raise OutputError(f"cannot write: {e.strerror or e}", path=path) from None
 
 
 class EventSink(Sink):
@@ -314,10 +312,8 @@ class EventSink(Sink):
         finally:
             if self._file is not None:
                 file, self._file = self._file, None
-                try:
+                with writing(self.path):
                     file.close()
-                except OSError as e:
-                    raise OutputError(f"cannot write: {e.strerror or e}", path=self.path) from None
 
     def outputs(self) -> list[Path]:
         paths = [self.path] if self.tracked else []
@@ -398,30 +394,24 @@ class EventSink(Sink):
 
     def _make_folder(self) -> None:
         if not self._folder_made:
-            try:
+            with writing(self.folder):
                 self.folder.mkdir(parents=True, exist_ok=True)
-            except OSError as e:
-                raise OutputError(f"cannot write: {e.strerror or e}", path=self.folder) from None
             self._folder_made = True
 
     def _open_csv(self) -> None:
-        try:
+        with writing(self.path):
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = self.path.open("w", newline="", encoding="utf-8")
             csv.writer(self._file).writerow(EVENT_COLUMNS)
-        except OSError as e:
-            raise OutputError(f"cannot write: {e.strerror or e}", path=self.path) from None
 
     def _write_row(self, row: list[str]) -> None:
         if self._file is None:
             self._open_csv()
         text = io.StringIO()
         csv.writer(text).writerow(row)
-        try:
+        with writing(self.path):
             self._file.write(text.getvalue())  # type: ignore[union-attr]
             self._file.flush()  # type: ignore[union-attr]
-        except OSError as e:
-            raise OutputError(f"cannot write: {e.strerror or e}", path=self.path) from None
         self.events += 1
 
 
@@ -466,11 +456,12 @@ def write_index(path: Path, parts: Iterable[tuple[str, Path]]) -> int:
             writer.writerow([row[c] for c in EVENT_COLUMNS])
             n += 1
     tmp = path.with_name(path.name + ".partial")
-    try:
-        tmp.write_text(text.getvalue(), encoding="utf-8", newline="")
-        os.replace(tmp, path)
-    except OSError as e:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise OutputError(f"cannot write: {e.strerror or e}", path=path) from None
+    with writing(path):
+        try:
+            tmp.write_text(text.getvalue(), encoding="utf-8", newline="")
+            os.replace(tmp, path)
+        except OSError:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise
     return n

@@ -30,7 +30,7 @@ import numpy as np
 from monodist import kitti
 from monodist.detections import Detections
 from monodist.distance import KITTI_HEIGHTS, kitti_class
-from monodist.errors import MonodistError, OutputError
+from monodist.errors import MonodistError, writing
 from monodist.io.sinks import FrameResult, Sink
 
 if TYPE_CHECKING:
@@ -150,13 +150,12 @@ class KittiLabelSink(Sink):
         name = frame.path.stem if frame.path is not None else f"{frame.index:06d}"
         cy = None if result.intrinsics is None else result.intrinsics.cy
         text = "".join(obj.to_line() + "\n" for obj in to_result_objects(result.detections, cy))
-        try:
-            if self._dir is None:
-                self._dir = self.root / self._stem
-                self._dir.mkdir(parents=True, exist_ok=True)
-            (self._dir / f"{name}.txt").write_text(text, encoding="utf-8")
-        except OSError as e:
-            raise OutputError(f"cannot write: {e.strerror or e}", path=self._dir) from None
+        folder = self.root / self._stem
+        with writing(folder / f"{name}.txt"):
+            if self._dir is None:  # set once the folder exists
+                folder.mkdir(parents=True, exist_ok=True)
+                self._dir = folder
+            (folder / f"{name}.txt").write_text(text, encoding="utf-8")
         self.written += 1
 
     def outputs(self) -> list[Path]:

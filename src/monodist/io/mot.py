@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 
-from monodist.errors import MonodistError, OutputError
+from monodist.errors import MonodistError, writing
 from monodist.io.sinks import FrameResult, Sink
 
 if TYPE_CHECKING:
@@ -59,15 +59,13 @@ class MotSink(Sink):
                 f"{x2 - x1:.2f},{y2 - y1:.2f},{float(dets.score[i]):.4f},-1,-1,-1\n"
             )
         path = self.root / f"{self._stem}.txt"
-        try:
+        with writing(path):
             if self._file is None:
                 self.root.mkdir(parents=True, exist_ok=True)
                 self._file = path.open("w", encoding="utf-8")
                 self._paths.append(path)
             self._file.write("".join(rows))  # a frame's lines in one write
             self._file.flush()
-        except OSError as e:
-            raise OutputError(f"cannot write: {e.strerror or e}", path=path) from None
 
     def end_source(self) -> None:
         if self._file is not None:

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 import numpy as np
 
 from monodist.detections import Detections
-from monodist.errors import MonodistError, OutputError
+from monodist.errors import MonodistError, OutputError, writing
 from monodist.names import printable
 from monodist.track.warning import LEVELS
 
@@ -195,11 +195,9 @@ class CsvSink(Sink):
         self._pending = 0
 
     def _open(self) -> None:
-        try:
+        with writing(self.path):
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = self.path.open("w", newline="", encoding="utf-8")
-        except OSError as e:
-            raise OutputError(f"cannot write: {e.strerror or e}", path=self.path) from None
         csv.writer(self._file).writerow([c.name for c in self.columns])
 
     def write(self, result: FrameResult) -> None:
@@ -209,24 +207,20 @@ class CsvSink(Sink):
         rows = [[c.value(result, i) for c in self.columns] for i in range(len(result.detections))]
         text = io.StringIO()
         csv.writer(text).writerows(rows)
-        try:
+        with writing(self.path):  # disk full: the frames flushed before are whole
             self._file.write(text.getvalue())  # type: ignore[union-attr]
             self._pending += 1
             if self._pending >= self.flush_every:
                 self._file.flush()  # type: ignore[union-attr]
                 self._pending = 0
-        except OSError as e:  # disk full: the frames flushed before are whole
-            raise OutputError(f"cannot write: {e.strerror or e}", path=self.path) from None
         self.rows += len(result.detections)
         self.frames += 1
 
     def close(self) -> None:
         if self._file is not None:
             file, self._file = self._file, None
-            try:
+            with writing(self.path):  # the last rows may not flush
                 file.close()
-            except OSError as e:  # the last rows could not be flushed
-                raise OutputError(f"cannot write: {e.strerror or e}", path=self.path) from None
 
     def outputs(self) -> list[Path]:
         return [self.path] if self.frames else []
@@ -260,10 +254,8 @@ class FrameSink(Sink):
             raise ValueError("FrameSink needs annotated frames")
         if self._dir is None:
             folder = self.root / self._stem
-            try:
+            with writing(folder):
                 folder.mkdir(parents=True, exist_ok=True)
-            except OSError as e:
-                raise OutputError(f"cannot write: {e.strerror or e}", path=folder) from None
             self._dir = folder
             self._dirs.append(folder)
         path = self._dir / f"{result.frame.index:06d}.jpg"
