@@ -552,10 +552,10 @@ class LiveSource(FrameSource):
         if raw.convert is None:
             self._skip(frame, "cannot be decoded")
             return False
-        limit = self.max_pixels
-        if limit is not None and raw.width * raw.height > limit:
-            size = f"{raw.width}x{raw.height}"
-            self._skip(frame, f"{size} pixels is above the limit (--max-megapixels)")
+        try:
+            check_pixels(raw.width, raw.height, self.max_pixels, frame)
+        except MonodistError as error:
+            self._skip(frame, error.message)
             return False
         return True
 
