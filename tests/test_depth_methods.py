@@ -99,7 +99,9 @@ def test_ground_uncertainty_grows_towards_horizon() -> None:
 def test_ground_bottom_cut_box_has_no_trusted_depth() -> None:
     out = ground(dets([[0.0, 200.0, 300.0, 374.0], [500.0, 160.0, 540.0, 171.0]]), KITTI, FRAME)
     assert out.truncated[0] and np.isinf(out.depth_std_m[0])
-    assert np.isnan(out.depth_m[1]) and np.isinf(out.depth_std_m[1])  # above the horizon
+    assert (
+        np.isnan(out.depth_m[1]) and np.isnan(out.depth_std_m[1]) and np.isnan(out.depth_hi_m[1])
+    )  # above the horizon
 
 
 # --- features ------------------------------------------------------------------------------

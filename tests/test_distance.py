@@ -11,7 +11,6 @@ from monodist.camera import Intrinsics
 from monodist.detections import Detections
 from monodist.distance import (
     KITTI_HEIGHTS,
-    TRUNCATED_REL_STD,
     available_methods,
     get_method,
     height_prior,
@@ -36,7 +35,10 @@ def test_pinhole_matches_hand_computation() -> None:
     np.testing.assert_allclose(out.depth_m, [z], rtol=1e-6)
     np.testing.assert_allclose(out.lateral_m, [x], rtol=1e-6)
     np.testing.assert_allclose(out.distance_m, [math.sqrt(x * x + y * y + z * z)], rtol=1e-6)
-    np.testing.assert_allclose(out.depth_std_m, [z * 0.138 / 1.527], rtol=1e-5)
+    # the std is the one of the calibrated 90 % interval around it (monodist.depth.interval)
+    lo, hi = float(out.depth_lo_m[0]), float(out.depth_hi_m[0])
+    assert lo <= out.depth_m[0] < hi
+    np.testing.assert_allclose(out.depth_std_m, [z * math.log(hi / lo) / (2 * 1.6449)], rtol=1e-4)
     assert out.method == "pinhole" and not out.truncated[0]
 
 
@@ -51,10 +53,12 @@ def test_border_boxes_are_truncated_with_wider_std() -> None:
     boxes = [[0, 100, 80, 200], [500, 300, 600, 374], [500, 100, 600, 200], [1239.5, 10, 1240, 20]]
     out = pinhole(dets(boxes, [0, 0, 0, 0], ("car",)), K, FRAME)
     assert out.truncated.tolist() == [True, True, False, True]
+    # a cut box gets the wide interval it deserves: wider, relative to its depth, than a whole
+    # box, and with a std to match (what the tracker weighs it by)
+    width = (out.depth_hi_m - out.depth_lo_m) / out.depth_m
     rel = out.depth_std_m / out.depth_m
-    car = 0.138 / 1.527
-    cut = math.hypot(car, TRUNCATED_REL_STD)
-    np.testing.assert_allclose(rel, [cut, cut, car, cut], rtol=1e-4)
+    assert min(width[[0, 1, 3]]) > width[2] and min(rel[[0, 1, 3]]) > rel[2]
+    assert min(width[[0, 1]]) > 1.5 * width[2]  # near cut boxes: far wider
 
 
 def test_existing_truncated_flag_is_kept() -> None:

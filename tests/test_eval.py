@@ -46,12 +46,14 @@ def test_gt_boxes_json_has_exactly_the_documented_shape(tmp_path: Path) -> None:
     result = eval_cli("--data", FIXTURE, "--gt-boxes", "--json", out, "-q")
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())
-    assert set(report) == {"distance", "distance_euclidean", "config"}  # no "detection"
+    # no "detection"
+    assert set(report) == {"distance", "distance_euclidean", "distance_reliability", "config"}
     assert set(report["distance"]) == {*kitti.DEFAULT_CLASSES, "vehicle"}
     for entry in report["distance"].values():
         assert set(entry) == {"all", "bins"}
         assert set(entry["bins"]) == BINS
-        assert set(METRIC_KEYS) | {"n"} <= set(entry["all"])
+        assert set(METRIC_KEYS) | {"n", "coverage90", "width90_rel"} <= set(entry["all"])
+    assert set(report["distance_reliability"]) == set(report["distance"])
     assert report["config"]["layout"] == "object"
     assert report["config"]["gt_boxes"] is True
 

@@ -26,7 +26,9 @@ from monodist.io.sources import Frame, ImageSequenceSource, ImageSource
 
 HEADER = (
     "source,frame,time_s,class,score,x1,y1,x2,y2,distance_m,depth_m,lateral_m,method,truncated,"
-    "track_id,depth_smooth_m,closing_speed_mps,ttc_s,in_path,warning,image"
+    "track_id,depth_smooth_m,closing_speed_mps,ttc_s,in_path,warning,image,"
+    "depth_lo_m,depth_hi_m,distance_lo_m,distance_hi_m,depth_smooth_lo_m,depth_smooth_hi_m,"
+    "closing_speed_std_mps,ttc_lo_s,warning_uncertain"
 )
 NAMES = ("Car", "Van")
 
@@ -42,6 +44,8 @@ def detections(n: int = 2) -> Detections:
         distance_m=np.array([12.345, np.nan][:n]),
         depth_m=np.array([12.0, np.nan][:n]),
         lateral_m=np.array([-2.004, np.nan][:n]),
+        depth_lo_m=np.array([10.0, np.nan][:n]),
+        depth_hi_m=np.array([np.inf, np.nan][:n]),
         truncated=np.array([False, True][:n]),
         method="pinhole",
     )
@@ -67,6 +71,13 @@ def read_rows(path: Path) -> list[dict[str, str]]:
 
 
 TRACK_FIELDS = ("track_id", "depth_smooth_m", "closing_speed_mps", "ttc_s", "in_path", "warning")
+TRACK_INTERVAL_FIELDS = (
+    "depth_smooth_lo_m",
+    "depth_smooth_hi_m",
+    "closing_speed_std_mps",
+    "ttc_lo_s",
+    "warning_uncertain",
+)
 
 
 def test_csv_header_and_rows(tmp_path: Path) -> None:
@@ -98,6 +109,12 @@ def test_csv_header_and_rows(tmp_path: Path) -> None:
         "truncated": "0",
         **dict.fromkeys(TRACK_FIELDS, ""),  # no tracking in this run: empty, not made up
         "image": "",  # a frame without a file (as from a video)
+        # the interval: distance's ends in the ratio of depth's; an unbounded end is "inf"
+        "depth_lo_m": "10.00",
+        "depth_hi_m": "inf",
+        "distance_lo_m": "10.29",
+        "distance_hi_m": "inf",
+        **dict.fromkeys(TRACK_INTERVAL_FIELDS, ""),
     }
     # NaN distances are empty fields; truncated is 0/1.
     assert (rows[1]["class"], rows[1]["distance_m"], rows[1]["depth_m"]) == ("Van", "", "")

@@ -44,18 +44,39 @@ def _text_color(background: Color) -> Color:
     return (0, 0, 0) if luma > 110 else (255, 255, 255)
 
 
+# An interval wider than this share of its distance says little: the label shows "~18 m?"
+# instead of a +- (a 90 % interval of 12-24 m around 18 m is already +-33 %).
+UNCERTAIN_REL_WIDTH = 0.7
+
+
+def distance_text(distance_m: float, lo_m: float = math.nan, hi_m: float = math.nan) -> str:
+    """'12.3 m +-1.1' (half the 90 % interval), '~18 m?' when the interval is very wide, or
+    '12.3 m' without one; '' without a distance."""
+    if not math.isfinite(distance_m):
+        return ""
+    if math.isnan(lo_m) or math.isnan(hi_m):
+        return f"{distance_m:.1f} m"
+    width = hi_m - lo_m
+    if not width <= UNCERTAIN_REL_WIDTH * distance_m:  # inf: unbounded
+        return f"~{distance_m:.0f} m?"
+    return f"{distance_m:.1f} m +-{width / 2:.1f}"
+
+
 def box_label(
     name: str,
     score: float,
     distance_m: float,
     track_id: int | None = None,
     ttc_s: float = math.nan,
+    distance_lo_m: float = math.nan,
+    distance_hi_m: float = math.nan,
 ) -> str:
-    """'car 0.87 12.3 m' ('car 0.87' without a distance; '#4 car ...' with a track id;
-    '... TTC 3.1 s' with a time to collision)."""
+    """'car 0.87 12.3 m +-1.1' ('car 0.87' without a distance; '#4 car ...' with a track id;
+    '... TTC 3.1 s' with a time to collision; see `distance_text` for the interval)."""
     label = f"{name} {score:.2f}"
-    if math.isfinite(distance_m):
-        label += f" {distance_m:.1f} m"
+    text = distance_text(distance_m, distance_lo_m, distance_hi_m)
+    if text:
+        label += f" {text}"
     if track_id is not None and track_id >= 0:
         label = f"#{track_id} {label}"
     if math.isfinite(ttc_s):
@@ -105,6 +126,7 @@ class BoxAnnotator:
         track_ids = detections.data.get("track_id")
         warning = detections.data.get("warning", np.zeros(len(detections), np.int64))
         ttc = detections.data.get("ttc_s", np.full(len(detections), np.nan))
+        lo, hi = detections.distance_lo_m, detections.distance_hi_m
         # Draw far boxes first so near ones (which matter more) end up on top.
         order = np.argsort(-np.nan_to_num(detections.distance_m, nan=np.inf), kind="stable")
         for i in order:
@@ -118,7 +140,10 @@ class BoxAnnotator:
                 continue
             track = None if track_ids is None else int(track_ids[i])
             name = detections.names[detections.class_id[i]]
-            label = box_label(name, float(detections.score[i]), distance, track, float(ttc[i]))
+            label = box_label(
+                name, float(detections.score[i]), distance, track, float(ttc[i]),
+                float(lo[i]), float(hi[i]),
+            )  # fmt: skip
             (tw, th), baseline = cv2.getTextSize(label, font, font_scale, text_thickness)
             pad = max(1, thickness)
             box_h = th + baseline + 2 * pad

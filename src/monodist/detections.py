@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-_FLOAT_FIELDS = ("distance_m", "depth_m", "lateral_m", "depth_std_m")
+_FLOAT_FIELDS = ("distance_m", "depth_m", "lateral_m", "depth_std_m", "depth_lo_m", "depth_hi_m")
 
 
 def _nan(n: int) -> np.ndarray:
@@ -27,7 +27,11 @@ class Detections:
     xyxy: (N, 4) float32 corners in frame pixels. score: (N,) float32 in [0, 1].
     class_id: (N,) int64 indices into `names`. distance_m / depth_m / lateral_m / depth_std_m:
     (N,) float32, NaN until a distance method fills them (depth is the camera Z axis, lateral the
-    X axis, distance the Euclidean norm). truncated: (N,) bool, box touches the image border.
+    X axis, distance the Euclidean norm). depth_lo_m / depth_hi_m: (N,) float32, the ends of the
+    method's calibrated 90 % interval for the depth (monodist.depth.interval); the distance
+    interval is the same ratio of distance_m (`distance_lo_m`, `distance_hi_m`), since lateral and
+    vertical offsets scale with the depth along the box's ray. truncated: (N,) bool, box touches
+    the image border.
     method: name of the distance method that filled the distance fields. data: extra per-box
     arrays of length N (e.g. "track_id"), carried through slicing.
     """
@@ -40,6 +44,8 @@ class Detections:
     depth_m: np.ndarray | None = None
     lateral_m: np.ndarray | None = None
     depth_std_m: np.ndarray | None = None
+    depth_lo_m: np.ndarray | None = None
+    depth_hi_m: np.ndarray | None = None
     truncated: np.ndarray | None = None
     method: str = ""
     data: dict[str, np.ndarray] = field(default_factory=dict)
@@ -105,6 +111,19 @@ class Detections:
     @property
     def height(self) -> np.ndarray:
         return self.xyxy[:, 3] - self.xyxy[:, 1]
+
+    @property
+    def distance_lo_m(self) -> np.ndarray:
+        return self._distance_at(self.depth_lo_m)
+
+    @property
+    def distance_hi_m(self) -> np.ndarray:
+        return self._distance_at(self.depth_hi_m)
+
+    def _distance_at(self, depth: np.ndarray) -> np.ndarray:
+        # distance / depth is fixed by the ray through the box's bottom centre
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (self.distance_m * (depth / self.depth_m)).astype(np.float32)
 
     def with_fields(self, **changes: object) -> Detections:
         """A copy with some fields replaced (validated again)."""

@@ -1,8 +1,9 @@
 """Distance of each detected box from the camera: the paper's pinhole rule, as a replaceable method.
 
 A distance method is a pure function `(detections, intrinsics, (frame_w, frame_h)) -> detections`
-that fills `distance_m`, `depth_m`, `lateral_m`, `depth_std_m`, `truncated` and `method`, with the
-intrinsics already scaled to the frame. `get_method(name)` picks one by name; "pinhole" is the
+that fills `distance_m`, `depth_m`, `lateral_m`, the calibrated 90 % interval (`depth_lo_m`,
+`depth_hi_m`, and `depth_std_m` derived from it), `truncated` and `method`, with the intrinsics
+already scaled to the frame. `get_method(name)` picks one by name; "pinhole" is the
 paper's (Z = fy * H / h with a per-class real height H); "ground", "learned" and "fused" are in
 monodist.depth (docs/distance-methods.md).
 
@@ -125,27 +126,21 @@ def pinhole(dets: Detections, intrinsics: Intrinsics, frame_wh: tuple[int, int])
 
     The box's bottom centre (u, v_bottom) is back-projected at that depth for the lateral offset
     X = (u - cx) Z / fx and the vertical offset Y = (v_bottom - cy) Z / fy; the distance is
-    |(X, Y, Z)|. depth_std_m = Z * sqrt(rel_std(H)^2 + TRUNCATED_REL_STD^2 if truncated), since Z
-    is proportional to H and a border-cut box underestimates h. Classes without a prior get NaN.
+    |(X, Y, Z)|. The std of log depth is sqrt(rel_std(H)^2 + TRUNCATED_REL_STD^2 if truncated),
+    since Z is proportional to H and a border-cut box underestimates h; the shipped interval
+    calibration turns it into the 90 % interval. Classes without a prior get NaN.
     """
+    # monodist.depth.result imports this module: import it when the method first runs
+    from monodist.depth.interval import shipped
+    from monodist.depth.result import with_depth
+
     truncated = dets.truncated | border_truncated(dets.xyxy, frame_wh)
     mean_h, rel_std = _class_priors(dets)
     box_h = dets.height
-    u = 0.5 * (dets.xyxy[:, 0] + dets.xyxy[:, 2])
-    v = dets.xyxy[:, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.where(box_h > 0, intrinsics.fy * mean_h / box_h, np.nan).astype(np.float32)
-    x = (u - intrinsics.cx) * z / intrinsics.fx
-    y = (v - intrinsics.cy) * z / intrinsics.fy
-    rel = np.sqrt(rel_std**2 + np.where(truncated, TRUNCATED_REL_STD**2, 0.0))
-    return dets.with_fields(
-        distance_m=np.sqrt(x**2 + y**2 + z**2),
-        depth_m=z,
-        lateral_m=x,
-        depth_std_m=z * rel,
-        truncated=truncated,
-        method="pinhole",
-    )
+        z = np.where(box_h > 0, intrinsics.fy * mean_h / box_h, np.nan)
+    log_std = np.sqrt(rel_std**2 + np.where(truncated, TRUNCATED_REL_STD**2, 0.0))
+    return with_depth(dets, intrinsics, frame_wh, z, log_std, "pinhole", shipped("pinhole"))
 
 
 # name -> "module:function". The methods beyond the baseline live in monodist.depth, which

@@ -22,7 +22,10 @@ model's "car" is Car, "bus" and "truck" are Truck).
 Distances are scored against the label's depth z and, beside it, the Euclidean distance of the
 label's bottom centre (x, y, z), for objects with 0 < z <= max_depth. Every registered distance
 method runs on the same boxes, so the report can put the chosen one beside the paper's pinhole
-rule; `config.distance` is the one reported as "distance" in the JSON.
+rule; `config.distance` is the one reported as "distance" in the JSON. Each entry also has
+coverage90 (share of true values inside the method's 90 % interval) and width90_rel (median
+interval width over the true value), and "distance_reliability" the observed coverage of the
+depth intervals at the nominal 50 / 68 / 80 / 90 / 95 %.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ import numpy as np
 from monodist import __version__, kitti
 from monodist.ap import GroundTruth, box_iou, evaluate_ap
 from monodist.camera import Intrinsics, load_calib
-from monodist.depth.metrics import binned_metrics
+from monodist.depth.metrics import binned_metrics, reliability
 from monodist.detections import Detections
 from monodist.distance import DistanceMethod, available_methods, get_method, kitti_class
 from monodist.errors import MonodistError
@@ -122,6 +125,11 @@ class DistanceSamples:
     dist: list[float] = field(default_factory=list)
     pred_depth: dict[str, list[float]] = field(default_factory=dict)
     pred_dist: dict[str, list[float]] = field(default_factory=dict)
+    # per method, per box: (lo, hi) of the 90 % depth and distance intervals, and the depth
+    # quantiles at every stored level (monodist.depth.interval); absent for --pred files
+    interval_depth: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    interval_dist: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    quantiles: dict[str, list[np.ndarray]] = field(default_factory=dict)
 
     def add(self, objects: Sequence[kitti.KittiObject], results: dict[str, Detections]) -> None:
         for obj in objects:
@@ -131,14 +139,37 @@ class DistanceSamples:
         for name, dets in results.items():
             self.pred_depth.setdefault(name, []).extend(np.asarray(dets.depth_m, float).tolist())
             self.pred_dist.setdefault(name, []).extend(np.asarray(dets.distance_m, float).tolist())
+            if "depth_quantiles" in dets.data:
+                depth = np.stack([dets.depth_lo_m, dets.depth_hi_m], 1)
+                dist = np.stack([dets.distance_lo_m, dets.distance_hi_m], 1)
+                self.interval_depth.setdefault(name, []).append(depth)
+                self.interval_dist.setdefault(name, []).append(dist)
+                self.quantiles.setdefault(name, []).append(dets.data["depth_quantiles"])
+
+    def _select(self, group: str) -> np.ndarray:
+        return np.isin(np.asarray(self.cls, dtype=object), group_members(group))
 
     def arrays(self, group: str, method: str, euclidean: bool = False) -> tuple[np.ndarray, ...]:
         """(pred, truth) of the boxes of a class or the vehicle group, for one method."""
-        members = group_members(group)
-        sel = np.isin(np.asarray(self.cls, dtype=object), members)
+        sel = self._select(group)
         pred = self.pred_dist if euclidean else self.pred_depth
         truth = self.dist if euclidean else self.depth
         return np.asarray(pred.get(method, []), float)[sel], np.asarray(truth, float)[sel]
+
+    def interval(
+        self, group: str, method: str, euclidean: bool = False
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lo, hi) of the method's 90 % intervals for the group's boxes; None without any."""
+        parts = (self.interval_dist if euclidean else self.interval_depth).get(method)
+        if not parts:
+            return None
+        both = np.concatenate(parts)[self._select(group)]
+        return both[:, 0], both[:, 1]
+
+    def depth_quantiles(self, group: str, method: str) -> np.ndarray | None:
+        """(n, K) depth quantiles of the group's boxes (QUANTILE_LEVELS); None without any."""
+        parts = self.quantiles.get(method)
+        return np.concatenate(parts)[self._select(group)] if parts else None
 
 
 @dataclass
@@ -160,7 +191,23 @@ class EvalResult:
         out = {}
         for group in self.groups:
             pred, truth = self.samples.arrays(group, method, euclidean)
-            out[group] = binned_metrics(pred, truth, max_depth=self.config.max_depth_m)
+            interval = self.samples.interval(group, method, euclidean)
+            out[group] = binned_metrics(
+                pred, truth, max_depth=self.config.max_depth_m, interval=interval
+            )
+        return out
+
+    def reliability(self, method: str) -> dict[str, dict[str, float | None]]:
+        """{group: {nominal level: observed coverage}} of the method's depth intervals (boxes
+        with 0 < z <= max_depth); empty for a method without intervals (--pred files)."""
+        out = {}
+        for group in self.groups:
+            quantiles = self.samples.depth_quantiles(group, method)
+            if quantiles is None:
+                return {}
+            _, truth = self.samples.arrays(group, method)
+            keep = (truth > 0) & (truth <= self.config.max_depth_m)
+            out[group] = reliability(quantiles[keep], truth[keep])
         return out
 
     def to_json(self) -> dict:
@@ -180,6 +227,7 @@ class EvalResult:
         report: dict = {
             "distance": self.distance(self.config.distance),
             "distance_euclidean": self.distance(self.config.distance, euclidean=True),
+            "distance_reliability": self.reliability(self.config.distance),
         }
         if self.detection is not None:
             report["detection"] = self.detection

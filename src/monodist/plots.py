@@ -49,7 +49,29 @@ def write_plots(result: EvalResult, out_dir: Path) -> list[Path]:
         _error_plot(plt, result, group, methods, out_dir / "distance_error.png"),
         _bin_plot(plt, result, group, methods, out_dir / "abs_rel_per_bin.png"),
     ]
+    if any(result.samples.depth_quantiles(group, m) is not None for m in methods):
+        paths.append(_reliability_plot(plt, result, group, methods, out_dir / "reliability.png"))
     return paths
+
+
+def _reliability_plot(
+    plt: Any, result: EvalResult, group: str, methods: list[str], path: Path
+) -> Path:
+    """Observed against nominal coverage of each method's depth intervals (ideal: diagonal)."""
+    fig, ax = plt.subplots(figsize=(4.6, 4.4))
+    ax.plot([0.4, 1], [0.4, 1], color="grey", lw=1, ls="--", label="ideal")
+    for method in methods:
+        levels = result.reliability(method).get(group)
+        if levels:
+            ax.plot([float(k) for k in levels], list(levels.values()), marker="o", label=method)
+    ax.set(xlim=(0.4, 1), ylim=(0.4, 1), xlabel="nominal coverage", ylabel="observed coverage")
+    ax.set_title(f"{group}: depth intervals ({_boxes(result)})", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _error_plot(plt: Any, result: EvalResult, group: str, methods: list[str], path: Path) -> Path:

@@ -21,7 +21,10 @@ _HEADERS = {
     "delta1": "d<1.25",
     "delta2": "d<1.25^2",
     "delta3": "d<1.25^3",
+    "coverage90": "cover90",
+    "width90_rel": "width90",
 }
+INTERVAL_KEYS = ("coverage90", "width90_rel")
 _DIGITS = {"rmse": 2, "mae": 2}
 
 
@@ -44,7 +47,9 @@ def distance_table(result: EvalResult, euclidean: bool = False) -> str:
     """Per class and range bin: n and every metric of the chosen method."""
     metrics = result.distance(result.config.distance, euclidean)
     truth = "Euclidean distance of the label's (x, y, z)" if euclidean else "the label's depth z"
-    head = f"{'class':<11}{'range':<7}{'n':>6}" + "".join(f"{_HEADERS[k]:>10}" for k in METRIC_KEYS)
+    first = next(iter(metrics.values()), {}).get("all", {})
+    keys = METRIC_KEYS + tuple(k for k in INTERVAL_KEYS if k in first)
+    head = f"{'class':<11}{'range':<7}{'n':>6}" + "".join(f"{_HEADERS[k]:>10}" for k in keys)
     lines = [f"Distance ({result.config.distance}) against {truth}", head]
     for group, entry in metrics.items():
         rows = {"all": entry["all"], **entry["bins"]}
@@ -52,8 +57,13 @@ def distance_table(result: EvalResult, euclidean: bool = False) -> str:
             rows = {"all": entry["all"]}
         for i, (name, m) in enumerate(rows.items()):
             label = group if i == 0 else ""
-            cells = "".join(f"{_fmt(k, m[k]):>10}" for k in METRIC_KEYS)
+            cells = "".join(f"{_fmt(k, m[k]):>10}" for k in keys)
             lines.append(f"{label:<11}{name:<7}{m['n']:>6}{cells}")
+    if len(keys) > len(METRIC_KEYS):
+        lines.append(
+            "cover90: share of true values inside the 90 % interval; width90: its median width "
+            "over the true value"
+        )
     if not result.config.gt_boxes:
         matched = {g: m["all"]["n"] for g, m in metrics.items()}
         lines.append(

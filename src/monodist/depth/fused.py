@@ -177,10 +177,8 @@ class FusedDistance:
         cls = class_indices(dets.names, dets.class_id)
         cues = self.cues(dets.xyxy.astype(np.float64), cls, intrinsics, frame_wh)
         log_z, log_std = fuse_log(cues, self.calibration)
-        z = np.exp(log_z)
-        std = np.where(np.isfinite(log_std), z * log_std, np.inf)
-        out = with_depth(dets, intrinsics, frame_wh, z, std, self.name)
-        return out.with_data(depth_log_std=log_std.astype(np.float32))
+        intervals = self.learned.intervals(self.name)
+        return with_depth(dets, intrinsics, frame_wh, np.exp(log_z), log_std, self.name, intervals)
 
 
 @functools.cache

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from monodist.depth.features import border_cuts
+from monodist.depth.interval import shipped
 from monodist.depth.result import with_depth
 from monodist.detections import Detections
 
@@ -74,10 +75,7 @@ class GroundDistance:
         z, log_std = self.depth(dets.xyxy[:, 3], intrinsics)
         cut_bottom = border_cuts(dets.xyxy, frame_wh)[:, 3]
         log_std = np.where(cut_bottom, np.inf, log_std)
-        std = np.where(np.isfinite(log_std), z * log_std, np.inf)
-        return with_depth(dets, intrinsics, frame_wh, z, std, self.name).with_data(
-            depth_log_std=log_std.astype(np.float32)
-        )
+        return with_depth(dets, intrinsics, frame_wh, z, log_std, self.name, shipped("ground"))
 
 
 def ground(dets: Detections, intrinsics: Intrinsics, frame_wh: tuple[int, int]) -> Detections:

@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Sequence
+import logging
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from monodist.depth.features import CLASSES, FEATURE_VERSION, box_features, class_indices
+from monodist.depth.interval import IntervalCalibration, gaussian
 from monodist.depth.result import with_depth
 from monodist.detections import Detections
 from monodist.errors import MonodistError
@@ -26,6 +28,8 @@ from monodist.runtime import import_onnxruntime
 
 if TYPE_CHECKING:
     from monodist.camera import Intrinsics
+
+_log = logging.getLogger(__name__)
 
 MODEL_FORMAT = "monodist-distance/1"
 DEFAULT_MODEL_NAME = "distance_regressor.onnx"  # shipped in models/ (package monodist.models)
@@ -46,9 +50,10 @@ def default_model_path() -> Path:
 class LearnedDistance:
     """DistanceMethod backed by the ONNX regressor: `LearnedDistance()(dets, intrinsics, wh)`.
 
-    depth_m is the model's point estimate (trained on relative error); depth_std_m is
-    Z * sigma, sigma the predicted std of log depth (first order), also kept per box in
-    `data["depth_log_std"]` for methods that fuse cues in log depth.
+    depth_m is the model's point estimate (trained on relative error); sigma, the predicted
+    std of log depth, is kept per box in `data["depth_log_std"]` for methods that fuse cues in
+    log depth, and the 90 % interval comes from sigma through the calibration stored with the
+    model (metadata "intervals", written by `train-distance`; see `intervals`).
     """
 
     name = "learned"
@@ -57,12 +62,15 @@ class LearnedDistance:
         self,
         model_path: str | Path | None = None,
         providers: Sequence[str] = ("CPUExecutionProvider",),
+        intervals: Mapping[str, IntervalCalibration] | None = None,
     ) -> None:
         self.model_path = Path(model_path) if model_path is not None else default_model_path()
         self.providers = tuple(providers)
         self._session: Any = None
         self._input = ""
         self.metadata: dict[str, Any] = {}
+        # method -> calibration; `intervals` given here override the model's (calibration code)
+        self._intervals: dict[str, IntervalCalibration] = dict(intervals or {})
 
     def _load(self) -> Any:
         """Create the session once, check providers and metadata against this code."""
@@ -97,6 +105,28 @@ class LearnedDistance:
         self._session = session
         return session
 
+    def intervals(self, method: str) -> IntervalCalibration:
+        """The interval calibration of `method` ("learned" or "fused") stored with the model,
+        or the Gaussian fallback when the model has none (a notice says so on load)."""
+        if method not in self._intervals:
+            self._load()
+            data = self.metadata.get("intervals", {}).get(method)
+            if data is None:
+                _log.warning(
+                    "%s has no interval calibration (written by an older train-distance): "
+                    "the %s intervals are Gaussian in its own std, not calibrated",
+                    self.model_path.name,
+                    method,
+                )
+                calibration = gaussian(f"{self.model_path.name}: no calibration")
+            else:
+                try:
+                    calibration = IntervalCalibration.from_json(data)
+                except MonodistError as exc:
+                    raise MonodistError(str(exc), path=self.model_path) from None
+            self._intervals[method] = calibration
+        return self._intervals[method]
+
     def predict(
         self,
         xyxy: np.ndarray,
@@ -119,9 +149,9 @@ class LearnedDistance:
     ) -> Detections:
         cls = class_indices(dets.names, dets.class_id)
         log_z, log_std = self.predict(dets.xyxy, cls, intrinsics, frame_wh)
-        z = np.exp(log_z)
-        out = with_depth(dets, intrinsics, frame_wh, z, z * log_std, self.name)
-        return out.with_data(depth_log_std=log_std.astype(np.float32))
+        return with_depth(
+            dets, intrinsics, frame_wh, np.exp(log_z), log_std, self.name, self.intervals(self.name)
+        )
 
 
 @functools.cache
@@ -135,6 +165,7 @@ def learned_from(model_path: Path) -> LearnedDistance:
     a MonodistError naming it before any frame is read)."""
     method = LearnedDistance(model_path)
     method._load()
+    method.intervals("learned")  # an older model's notice now, not at the first box
     return method
 
 

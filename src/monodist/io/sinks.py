@@ -171,7 +171,29 @@ TRACK_COLUMNS: tuple[Column, ...] = (
 IMAGE_COLUMNS: tuple[Column, ...] = (
     Column("image", lambda r, i: "" if r.frame.path is None else printable(r.frame.path.name)),
 )
-CSV_COLUMNS: tuple[Column, ...] = DETECT_COLUMNS + TRACK_COLUMNS + IMAGE_COLUMNS
+
+
+def _bound(value: float) -> str:
+    """An interval end: 2 decimals, "inf" for an unbounded one, empty where unknown (NaN)."""
+    value = float(value)
+    return "inf" if value == math.inf else _fmt(2)(value)
+
+
+# 90 % intervals (monodist.depth.interval; the tracker's for the smoothed depth, the closing
+# speed and TTC), appended after the columns above so readers of the older files keep working.
+# warning_uncertain is 1 where the warning comes only from the conservative side of an interval.
+INTERVAL_COLUMNS: tuple[Column, ...] = (
+    Column("depth_lo_m", lambda r, i: _bound(r.detections.depth_lo_m[i])),
+    Column("depth_hi_m", lambda r, i: _bound(r.detections.depth_hi_m[i])),
+    Column("distance_lo_m", lambda r, i: _bound(r.detections.distance_lo_m[i])),
+    Column("distance_hi_m", lambda r, i: _bound(r.detections.distance_hi_m[i])),
+    Column("depth_smooth_lo_m", _data("depth_smooth_lo_m", _bound)),
+    Column("depth_smooth_hi_m", _data("depth_smooth_hi_m", _bound)),
+    Column("closing_speed_std_mps", _data("closing_speed_std_mps", _fmt(2))),
+    Column("ttc_lo_s", _data("ttc_lo_s", _fmt(2))),
+    Column("warning_uncertain", _data("warning_uncertain", lambda v: str(int(v)))),
+)
+CSV_COLUMNS: tuple[Column, ...] = DETECT_COLUMNS + TRACK_COLUMNS + IMAGE_COLUMNS + INTERVAL_COLUMNS
 CSV_HEADER: tuple[str, ...] = tuple(c.name for c in CSV_COLUMNS)
 
 

@@ -15,8 +15,11 @@ Per frame (Zhang et al., ByteTrack, ECCV 2022):
 
 Boxes only match boxes of the same class group (vehicle, person, two-wheeler), so a pedestrian
 walking past a car does not steal its track. Each matched box feeds the track's DepthKalman
-with its distance estimate and std; the track's smoothed depth, closing speed (positive when
-approaching) and TTC go back onto the box. TTC = depth / closing speed, only while closing
+with its distance estimate and the std of its calibrated interval (a border-cut box with a wide
+interval moves the estimate little); the track's smoothed depth with its 90 % interval, closing
+speed (positive when approaching) with its std, and TTC with its soonest plausible value
+(`ttc_lo_s`: the interval's near end at the fastest closing speed within 90 %) go back onto
+the box. TTC = depth / closing speed, only while closing
 faster than `min_closing_mps`, with at least `min_depth_updates` measurements over at least
 `min_span_s`, and when the closing speed's std is below `max_speed_rel_std` of its value: never
 from a single frame, never negative.
@@ -27,6 +30,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from statistics import NormalDist
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -34,11 +38,22 @@ from scipy.optimize import linear_sum_assignment
 from monodist.ap import box_iou
 from monodist.detections import Detections
 from monodist.distance import kitti_class
-from monodist.track.kalman import BoxKalman, DepthKalman, xyah_to_xyxy
+from monodist.track.kalman import MIN_DEPTH_M, BoxKalman, DepthKalman, xyah_to_xyxy
 
 _log = logging.getLogger(__name__)
 
-TRACK_FIELDS = ("track_id", "depth_smooth_m", "closing_speed_mps", "ttc_s")
+# Per-box fields the tracker adds to Detections.data (track_id first; NaN where not tracked).
+TRACK_FIELDS = (
+    "track_id",
+    "depth_smooth_m",
+    "depth_smooth_lo_m",
+    "depth_smooth_hi_m",
+    "closing_speed_mps",
+    "closing_speed_std_mps",
+    "ttc_s",
+    "ttc_lo_s",
+)
+Z90 = NormalDist().inv_cdf(0.95)  # half-width of a Gaussian 90 % interval, in stds
 _GROUP = {"Car": 0, "Van": 0, "Truck": 0, "Tram": 0, "Pedestrian": 1, "Person_sitting": 1}
 _GROUP |= {"Cyclist": 2}
 
@@ -123,7 +138,7 @@ class Tracker:
         return dt
 
     def step(self, dets: Detections, time_s: float) -> Detections:
-        """The frame's detections with track_id, depth_smooth_m, closing_speed_mps, ttc_s."""
+        """The frame's detections with the TRACK_FIELDS in `data`."""
         cfg = self.config
         dt = self._dt(time_s)
         time_s = self.last_time
@@ -216,21 +231,34 @@ class Tracker:
     def _annotate(self, dets: Detections, owner: list[Track | None]) -> Detections:
         n = len(dets)
         track_id = np.full(n, -1, np.int64)
-        depth = np.full(n, np.nan, np.float32)
-        closing = np.full(n, np.nan, np.float32)
-        ttc = np.full(n, np.nan, np.float32)
+        fields = {name: np.full(n, np.nan, np.float32) for name in TRACK_FIELDS[1:]}
         for d, track in enumerate(owner):
             if track is None or not track.confirmed:
                 continue  # tentative tracks are not shown: one frame is not a track
             track_id[d] = track.track_id
             f = track.depth
-            if math.isfinite(f.z):
-                depth[d] = f.z
-                closing[d] = -f.v
-                ttc[d] = self._ttc(f)
-        return dets.with_data(
-            track_id=track_id, depth_smooth_m=depth, closing_speed_mps=closing, ttc_s=ttc
-        )
+            if not math.isfinite(f.z):
+                continue
+            # 90 % intervals of the filter's Gaussian state; the depth's lower end stops at the
+            # filter's floor, like the state itself
+            half = Z90 * math.sqrt(max(f.p00, 0.0))
+            closing = -f.v
+            ttc = self._ttc(f)
+            values = {
+                "depth_smooth_m": f.z,
+                "depth_smooth_lo_m": max(f.z - half, MIN_DEPTH_M),
+                "depth_smooth_hi_m": f.z + half,
+                "closing_speed_mps": closing,
+                "closing_speed_std_mps": f.speed_std,
+                "ttc_s": ttc,
+                # the soonest the interval allows: nearest depth at the fastest closing speed
+                "ttc_lo_s": max(f.z - half, MIN_DEPTH_M) / (closing + Z90 * f.speed_std),
+            }
+            if not math.isfinite(ttc):
+                values["ttc_lo_s"] = math.nan  # only from a settled filter, as ttc_s
+            for name, value in values.items():
+                fields[name][d] = value
+        return dets.with_data(track_id=track_id, **fields)
 
     def _ttc(self, f: DepthKalman) -> float:
         cfg = self.config

@@ -10,6 +10,10 @@ Levels, for in-path vehicles (cars, vans, trucks, buses) with a track:
   moving away (closing speed >= 0: tailgating, or creeping up in a jam);
 - `none` otherwise.
 
+Each level is judged on the conservative side of the tracker's 90 % intervals (the soonest
+TTC, the nearest depth), so an uncertain estimate warns earlier rather than later; a warning
+that the point estimates alone would not raise is flagged `warning_uncertain`.
+
 Why these numbers: NHTSA's FCW test procedure expects a warning at a TTC of 2.0-2.4 s (the
 driver needs about 1.5 s to react and brake); Euro NCAP's AEB tests put autonomous braking
 at 1-1.5 s and earlier warnings around 2-3 s. 4 s is an early "watch out" a driver can still
@@ -47,10 +51,26 @@ class WarningConfig:
             raise MonodistError("--lane-half-width must be > 0 and the minimum distance >= 0")
 
 
-def assess(dets: Detections, config: WarningConfig) -> Detections:
-    """Detections with `in_path` (bool) and `warning` (int index into LEVELS) in `data`.
+def _levels(
+    in_path: np.ndarray, ttc: np.ndarray, depth: np.ndarray, closing: np.ndarray, c: WarningConfig
+) -> np.ndarray:
+    level = np.zeros(len(in_path), np.int64)
+    with np.errstate(invalid="ignore"):
+        caution = (ttc <= c.ttc_caution_s) | ((depth < c.min_distance_m) & (closing >= 0))
+        level[in_path & caution] = 1
+        level[in_path & (ttc <= c.ttc_danger_s)] = 2
+    return level
 
-    Needs the tracker's fields; boxes without a track are never in a warning."""
+
+def assess(dets: Detections, config: WarningConfig) -> Detections:
+    """Detections with `in_path` (bool), `warning` (int index into LEVELS) and
+    `warning_uncertain` (bool) in `data`.
+
+    The level is taken on the conservative side of the tracker's intervals: the soonest TTC
+    (`ttc_lo_s`) and the near end of the smoothed depth (`depth_smooth_lo_m`). Where the point
+    values alone (`ttc_s`, `depth_smooth_m`) give a lower level, the warning is raised only
+    because the estimate is uncertain, and `warning_uncertain` says so. Needs the tracker's
+    fields; boxes without a track are never in a warning."""
     n = len(dets)
     names = np.array([name.lower() for name in dets.names], dtype=object)
     vehicle = np.isin(names[dets.class_id], list(_VEHICLES)) if n else np.zeros(0, bool)
@@ -58,12 +78,16 @@ def assess(dets: Detections, config: WarningConfig) -> Detections:
     lateral = dets.lateral_m if dets.lateral_m is not None else np.full(n, np.nan)
     with np.errstate(invalid="ignore"):
         in_path = vehicle & tracked & (np.abs(lateral) <= config.lane_half_width_m)
-    ttc = dets.data.get("ttc_s", np.full(n, np.nan))
-    depth = dets.data.get("depth_smooth_m", np.full(n, np.nan))
-    closing = dets.data.get("closing_speed_mps", np.full(n, np.nan))
-    level = np.zeros(n, np.int64)
-    with np.errstate(invalid="ignore"):
-        caution = (ttc <= config.ttc_caution_s) | ((depth < config.min_distance_m) & (closing >= 0))
-        level[in_path & caution] = 1
-        level[in_path & (ttc <= config.ttc_danger_s)] = 2
-    return dets.with_data(in_path=in_path, warning=level)
+    nan = np.full(n, np.nan)
+    ttc = dets.data.get("ttc_s", nan)
+    depth = dets.data.get("depth_smooth_m", nan)
+    closing = dets.data.get("closing_speed_mps", nan)
+    point = _levels(in_path, ttc, depth, closing, config)
+    level = _levels(
+        in_path,
+        np.fmin(dets.data.get("ttc_lo_s", ttc), ttc),
+        np.fmin(dets.data.get("depth_smooth_lo_m", depth), depth),
+        closing,
+        config,
+    )
+    return dets.with_data(in_path=in_path, warning=level, warning_uncertain=level > point)

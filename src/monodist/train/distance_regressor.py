@@ -4,7 +4,10 @@ The model is a small MLP on the box-geometry features of `monodist.depth.feature
 outputs per box: a point estimate of log depth, trained on the relative error |Z_hat / Z - 1|
 (the abs_rel that distance benchmarks report, so near objects weigh as much as far ones), and a
 log-variance of the log-depth residual around it, trained by Gaussian negative log-likelihood
-with the point estimate held fixed, so the model also says how far to trust each answer.
+with the point estimate held fixed, so the model also says how far to trust each answer. After
+export, the 90 % intervals of learned and fused are calibrated on the training drives and half
+of the held-out ones and stored in the model's metadata ("intervals", monodist.depth.calibrate);
+the other held-out half gives the coverage figures of the model card.
 
 KITTI 2D boxes are projections of the labelled 3D boxes (within about a pixel, clipped to the
 image), which allows honest augmentation: every labelled 3D box is also moved to new places on
@@ -28,6 +31,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from monodist.depth.calibrate import (
+    box_outputs,
+    calibration_drives,
+    fit_methods,
+    write_model_intervals,
+)
 from monodist.depth.dataset import (
     LabelBoxes,
     is_holdout,
@@ -45,13 +54,15 @@ from monodist.depth.features import (
 )
 from monodist.depth.fused import (
     CueCalibration,
+    FusedDistance,
     FusionCalibration,
     fuse_log,
     ground_cue,
     pinhole_cue,
 )
 from monodist.depth.ground import GroundDistance
-from monodist.depth.learned import LOG_VAR_RANGE, MODEL_FORMAT
+from monodist.depth.interval import MIN_COUNT, gaussian
+from monodist.depth.learned import LOG_VAR_RANGE, MODEL_FORMAT, LearnedDistance
 from monodist.depth.metrics import binned_metrics
 from monodist.errors import MonodistError
 
@@ -221,6 +232,9 @@ class TrainReport:
     n_train_rows: int
     holdout_drives: list[str]
     holdout_car_metrics: dict = field(default_factory=dict)
+    # the 90 % intervals on the test half of the held-out drives (never used to calibrate)
+    interval_test_drives: list[str] = field(default_factory=list)
+    interval_car_metrics: dict = field(default_factory=dict)
     train_seconds: float = 0.0
     onnx_bytes: int = 0
 
@@ -364,6 +378,30 @@ def evaluate_cars(model: DistanceMLP, b: LabelBoxes, max_depth_m: float = 80.0) 
     return binned_metrics(pred, sel.depth_m, max_depth=max_depth_m)
 
 
+def calibrate_intervals(
+    path: Path, boxes: LabelBoxes, held: np.ndarray, min_count: int = MIN_COUNT
+) -> tuple[list, dict]:
+    """Calibrate the intervals of the regressor at `path` and store them in its metadata.
+
+    Calibration boxes: every drive but the test half of the held-out ones
+    (`monodist.depth.calibrate`); returns the test drives and the Car figures on them.
+    """
+    half = calibration_drives(boxes.drive)
+    raw = {"learned": gaussian(), "fused": gaussian()}  # outputs to fit on: no notice
+    learned = LearnedDistance(path, intervals=raw)
+    methods = {"learned": learned, "fused": FusedDistance(learned)}
+    calib = boxes[~held | half]
+    source = f"{len(calib)} KITTI boxes of the training drives and half of the held-out ones"
+    write_model_intervals(path, fit_methods(calib, methods, source, min_count))
+    test = boxes[held & ~half & boxes.in_object_layout]
+    test = test[(test.cls == CLASSES.index("Car")) & (test.depth_m <= 80.0)]
+    if not len(test):
+        return [], {}
+    o = box_outputs(test, {"learned": LearnedDistance(path)})["learned"]
+    metrics = binned_metrics(o["depth"], test.depth_m, interval=(o["lo"], o["hi"]))
+    return sorted(set(test.drive.tolist())), metrics
+
+
 def train_distance(
     data_dirs: list[Path],
     out: Path,
@@ -417,6 +455,13 @@ def train_distance(
         "fusion": fusion.to_json(),
     }
     export_onnx(model, out, metadata)
+    log("calibrating the 90 % intervals of learned and fused")
+    try:
+        report.interval_test_drives, report.interval_car_metrics = calibrate_intervals(
+            out, boxes[ok], held[ok]
+        )
+    except MonodistError as exc:  # too few boxes: the model's own std, as a Gaussian, stays
+        log(f"intervals not calibrated: {exc}")
     report.onnx_bytes = out.stat().st_size
     card = out.with_suffix(".json")
     card.write_text(json.dumps(asdict(report) | {"metadata": metadata}, indent=2) + "\n")
