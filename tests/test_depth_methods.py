@@ -348,3 +348,23 @@ def test_cli_distance_model_option(small_model: Path, tmp_path: Path) -> None:
     ]
     result = runner.invoke(app, [*detect, "--distance", "pinhole", "--distance-model", str(bad)])
     assert result.exit_code == 2 and "learned or fused" in result.output
+
+
+def test_train_distance_calibrates_the_intervals_it_can(small_model: Path, tmp_path: Path) -> None:
+    """The fixtures' 30 boxes are too few for the default 40 per regime: the model keeps the
+    Gaussian fallback (with its notice); with enough boxes the intervals go into its metadata."""
+    import shutil
+
+    from monodist.depth.dataset import LabelBoxes, load_kitti_boxes
+    from monodist.train.distance_regressor import calibrate_intervals
+
+    assert (
+        "intervals" not in LearnedDistance(small_model)._load().get_modelmeta().custom_metadata_map
+    )
+    model = shutil.copy(small_model, tmp_path / "calibrated.onnx")
+    boxes = LabelBoxes.concat(load_kitti_boxes(DATA / d) for d in ("object", "tracking"))
+    calibrate_intervals(Path(model), boxes, np.zeros(len(boxes), bool), min_count=5)
+    method = LearnedDistance(model)
+    assert method.intervals("learned").calibrated and method.intervals("fused").calibrated
+    out = method(dets([[600.0, 180.0, 650.0, 215.0]]), KITTI, FRAME)
+    assert out.depth_lo_m[0] <= out.depth_m[0] <= out.depth_hi_m[0]
