@@ -26,6 +26,7 @@ from monodist.runtime import import_onnxruntime
 
 CUDA = "CUDAExecutionProvider"
 CPU = "CPUExecutionProvider"
+_BACKENDS = {CPU: "CPU provider", CUDA: "CUDA"}
 MAX_NMS = 30_000  # at most this many candidates (best scores) enter NMS, as in YOLOv7
 
 
@@ -78,15 +79,26 @@ def _providers(device: str, available: Sequence[str]) -> tuple[list[Any], bool]:
                 f"(available: {', '.join(available)}); install onnxruntime-gpu or use --device cpu"
             )
         return [(CUDA, {"device_id": int(index or 0)}), CPU], True
-    raise MonodistError(f"unknown device {device!r}; use cpu, cuda, cuda:N or auto")
+    raise MonodistError(f"unknown device {device!r}; use cpu, openvino, cuda, cuda:N or auto")
 
 
 def _open_session(model: Path, device: str = "cpu", threads: int | None = None) -> Any:
-    """One onnxruntime InferenceSession, with its providers checked."""
+    """One onnxruntime InferenceSession, with its providers checked.
+
+    auto: CUDA where this onnxruntime has it, else OpenVINO where its plugin is installed and
+    the CPU runs it in bf16 (monodist.openvino), else the CPU provider.
+    """
     ort = import_onnxruntime()
     if not model.is_file():
         raise MonodistError("model file not found", path=model)
-    providers, need_cuda = _providers(device, ort.get_available_providers())
+    available = ort.get_available_providers()
+    name = device.lower()
+    openvino = None
+    if name == "openvino" or (name == "auto" and CUDA not in available):
+        from monodist.openvino import EP_NAME, for_device
+
+        openvino = for_device(ort, name)
+    providers, need_cuda = ([], False) if openvino else _providers(device, available)
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -96,11 +108,21 @@ def _open_session(model: Path, device: str = "cpu", threads: int | None = None) 
             raise MonodistError(f"threads must be at least 1, got {threads}")
         options.intra_op_num_threads = threads
     options.log_severity_level = 3  # errors only; what matters is raised below
+    if openvino is not None:
+        openvino.configure(options, threads)
     try:
-        session = ort.InferenceSession(str(model), sess_options=options, providers=providers)
+        session = ort.InferenceSession(
+            str(model), sess_options=options, providers=providers or None
+        )
     except Exception as exc:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail...)
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise MonodistError(f"cannot load as an ONNX model: {first_line}", path=model) from None
+    if openvino is not None and session.get_providers()[0] != EP_NAME:
+        raise MonodistError(
+            f"the OpenVINO provider did not take the model (session runs on "
+            f"{session.get_providers()}); use --device cpu",
+            path=model,
+        )
     if need_cuda and session.get_providers()[0] != CUDA:
         raise MonodistError(
             f"{CUDA} failed to load (session runs on {session.get_providers()}); check the "
@@ -189,6 +211,12 @@ class OnnxDetector:
         self.model_path = model
         self._session = _open_session(model, device, threads)
         self.providers: list[str] = list(self._session.get_providers())
+        # what runs the model, for the run summary: 'CPU provider', 'OpenVINO bf16', 'CUDA'
+        self.backend = _BACKENDS.get(self.providers[0], self.providers[0])
+        if self.providers[0] == "OpenVINOExecutionProvider":
+            from monodist.openvino import load
+
+            self.backend = load(import_onnxruntime()).label()
 
         inp = self._session.get_inputs()[0]
         if len(inp.shape) != 4:

@@ -93,6 +93,7 @@ class EvalConfig:
     conf: float = 0.25
     imgsz: int | None = None
     threads: int | None = None
+    device: str = "cpu"  # where the model runs (monodist.detector: cpu, openvino, cuda, auto)
     track: bool = True  # tracking layout: also run the tracker and score it
     fps: float = 10.0  # frame rate of tracking sequences (KITTI: 10 Hz)
 
@@ -392,6 +393,7 @@ def evaluate(
             conf=AP_CONF,
             iou=AP_NMS_IOU,
             threads=config.threads,
+            device=config.device,
         )
     preds = None  # frame key -> its detections, with --pred: all read (and checked) up front
     if config.pred is not None:

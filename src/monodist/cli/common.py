@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from monodist.cli.options import Precision
+from monodist.cli.options import Device, Precision
 from monodist.errors import MonodistError
 
 if TYPE_CHECKING:
@@ -108,18 +108,41 @@ def split_classes(value: str | None) -> list[str] | None:
     return names
 
 
-def model_path(model: Path | None, precision: Precision = Precision.auto) -> tuple[Path, str]:
-    """The model file to run and how it was chosen, e.g. 'int8 (VNNI)' for the shipped one."""
+def resolve_device(device: Device) -> str:
+    """The device sessions open on: `auto` becomes "openvino" where it would pick the OpenVINO
+    plugin (monodist.openvino), so the model's precision can follow; else as given."""
+    if device is not Device.auto:
+        return device.value
+    from monodist.detector import CUDA
+    from monodist.openvino import for_device
+    from monodist.runtime import import_onnxruntime
+
+    ort = import_onnxruntime()
+    if CUDA in ort.get_available_providers() or for_device(ort, "auto") is None:
+        return device.value
+    return Device.openvino.value
+
+
+def model_path(
+    model: Path | None, precision: Precision = Precision.auto, device: str = "cpu"
+) -> tuple[Path, str]:
+    """The model file to run and how it was chosen, e.g. 'int8 (VNNI)' for the shipped one.
+
+    On OpenVINO `auto` takes the fp32 model: the plugin runs it in bf16 where the CPU has bf16,
+    faster than the int8 copy there (15.7 ms against 35-39 ms on a Zen 4 EPYC)."""
     if model is not None:
         if precision != Precision.auto:
             raise MonodistError("--precision picks a shipped model; with --model the file decides")
         return model, "given"
-    from monodist.cpu import choose_precision, cpu_features
+    from monodist.cpu import PrecisionChoice, choose_precision, cpu_features
     from monodist.detector import default_model_path, int8_loss_of
 
     cpu = cpu_features()
     int8 = default_model_path("int8") if precision == Precision.auto and cpu.vnni else None
-    choice = choose_precision(precision.value, cpu, int8_loss_of(int8) if int8 else None)
+    if precision == Precision.auto and device == Device.openvino.value:
+        choice = PrecisionChoice("fp32", "OpenVINO")
+    else:
+        choice = choose_precision(precision.value, cpu, int8_loss_of(int8) if int8 else None)
     found = default_model_path(choice.precision)
     if found is None:
         raise MonodistError(f"no default model is installed ({choice.label()}); pass --model FILE")

@@ -13,6 +13,7 @@ from monodist.cli.common import (
     max_pixels,
     model_path,
     quiet_opencv,
+    resolve_device,
     split_classes,
     tracking_options,
     user_errors,
@@ -214,7 +215,8 @@ def detect(
         event_sink = _event_sink(events, tracking, out)
         if event_sink is not None:
             sinks.append(event_sink)
-        model_file, chosen = model_path(model, precision)
+        device_name = resolve_device(device)
+        model_file, chosen = model_path(model, precision, device_name)
         detector = OnnxDetector(
             model_file,
             names=None if names is None else read_names_file(names),
@@ -223,7 +225,7 @@ def detect(
             iou=iou,
             classes=split_classes(classes),
             threads=threads,
-            device=device.value,
+            device=device_name,
         )
         summary = pipeline.run(
             sources,
@@ -243,7 +245,8 @@ def detect(
             raise typer.Exit(summary.exit_code)  # each failure has been printed already
         if not quiet or summary.interrupted:
             typer.echo(
-                f"{summary.line()}{_events_note(event_sink)}; model {model_file.name}, {chosen}"
+                f"{summary.line()}{_events_note(event_sink)}; model {model_file.name}, {chosen}, "
+                f"{detector.backend}"
             )
         raise typer.Exit(summary.exit_code)
 

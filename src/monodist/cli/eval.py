@@ -9,7 +9,14 @@ from typing import Annotated
 
 import typer
 
-from monodist.cli.common import cli_logging, model_path, split_classes, user_errors, wants_debug
+from monodist.cli.common import (
+    cli_logging,
+    model_path,
+    resolve_device,
+    split_classes,
+    user_errors,
+    wants_debug,
+)
 from monodist.cli.options import (
     INPUT,
     MODEL,
@@ -17,6 +24,8 @@ from monodist.cli.options import (
     TRACKING,
     CameraHeightOpt,
     DebugOpt,
+    Device,
+    DeviceOpt,
     DistanceModelOpt,
     DistanceName,
     DistanceOpt,
@@ -132,6 +141,7 @@ def eval_(
         ),
     ] = None,
     threads: ThreadsOpt = None,
+    device: DeviceOpt = Device.cpu,
     # Distance
     distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
     camera_height: CameraHeightOpt = None,
@@ -178,7 +188,8 @@ def eval_(
         if gt_boxes + sum(v is not None for v in given) > 1:
             raise MonodistError("give one of --model, --pred, --pred-tracks and --gt-boxes")
         no_model = gt_boxes or pred is not None or pred_tracks is not None
-        model_file, chosen = (None, "") if no_model else model_path(model, precision)
+        device_name = resolve_device(device)
+        model_file, chosen = (None, "") if no_model else model_path(model, precision, device_name)
         config = EvalConfig(
             data=data,
             model=model_file,
@@ -194,6 +205,7 @@ def eval_(
             conf=conf,
             imgsz=imgsz,
             threads=threads,
+            device=device_name,
             track=track,
             fps=fps,
         )

@@ -37,9 +37,11 @@ def finite(value: float | None) -> float | None:
 
 
 class Device(StrEnum):
-    """Where onnxruntime runs the model (auto: CUDA when this onnxruntime has it, else CPU)."""
+    """Where onnxruntime runs the model (auto: CUDA when this onnxruntime has it, else OpenVINO
+    where its plugin is installed and the CPU runs bf16, else the CPU provider)."""
 
     cpu = "cpu"
+    openvino = "openvino"
     cuda = "cuda"
     auto = "auto"
 
@@ -211,7 +213,13 @@ ClassesOpt = Annotated[
     ),
 ]
 DeviceOpt = Annotated[
-    Device, typer.Option(help="Run the model on cpu, cuda or auto.", rich_help_panel=MODEL)
+    Device,
+    typer.Option(
+        help="Run the model on cpu (onnxruntime's CPU provider), openvino (needs "
+        "monodist[openvino]; fastest on CPUs with bf16), cuda, or auto: cuda if this "
+        "onnxruntime has it, else openvino where installed and the CPU has bf16, else cpu.",
+        rich_help_panel=MODEL,
+    ),
 ]
 ThreadsOpt = Annotated[
     int | None,

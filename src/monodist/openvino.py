@@ -1,0 +1,139 @@
+"""The OpenVINO execution provider, an optional extra (`pip install 'monodist[openvino]'`).
+
+Intel's `onnxruntime-ep-openvino` package (MIT) is an onnxruntime plugin: its library is
+registered once per process (`register_execution_provider_library`) and a session picks its
+CPU device with `SessionOptions.add_provider_for_devices`; the model still goes in and out
+through the onnxruntime API, so nothing else in monodist changes. Settings go through the
+plugin's `load_config` (its older provider options are ignored with a warning): threads,
+inference precision and a compiled-model cache.
+
+Why optional and why not always: on CPUs with native bf16 (AVX-512 BF16, AMX) OpenVINO runs the
+fp32 model in bf16, 2.7x faster than the CPU provider on a Zen 4 EPYC with outputs within 0.01
+in objectness; without bf16 it runs fp32 at about the CPU provider's speed (1.0-1.2x on a
+Skylake-class Xeon, measured), so `--device auto` takes it only where the device reports BF16
+among its optimisation capabilities, and the wheel (53 MB) is not forced on anyone.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from monodist.errors import MonodistError
+
+_log = logging.getLogger(__name__)
+
+EP_NAME = "OpenVINOExecutionProvider"
+INSTALL_HINT = "pip install 'monodist[openvino]'"
+
+
+class OpenVinoUnavailable(Exception):
+    """The plugin is not installed (`installed` False) or cannot load here (why in the text)."""
+
+    def __init__(self, reason: str, installed: bool) -> None:
+        super().__init__(reason)
+        self.installed = installed
+
+
+@dataclass(frozen=True)
+class OpenVinoCpu:
+    """The plugin's CPU device: the OrtEpDevice handles and what OpenVINO says the CPU can do."""
+
+    devices: tuple[Any, ...]
+    name: str
+    capabilities: frozenset[str]
+
+    @property
+    def bf16(self) -> bool:
+        return "BF16" in self.capabilities
+
+    @property
+    def precision(self) -> str:
+        """What the fp32 model runs in: bf16 where the CPU has it (OpenVINO's default there)."""
+        return "bf16" if self.bf16 else "fp32"
+
+    def label(self) -> str:
+        return f"OpenVINO {self.precision}"
+
+    def configure(self, options: Any, threads: int | None) -> None:
+        """Select this device for a session, with its threads, precision and model cache."""
+        config = {"INFERENCE_PRECISION_HINT": "bf16" if self.bf16 else "f32"}
+        if threads is not None:
+            config["INFERENCE_NUM_THREADS"] = str(threads)
+        cache = cache_dir()
+        if cache is not None:
+            config["CACHE_DIR"] = str(cache)
+        load_config = json.dumps({"CPU": config})
+        options.add_provider_for_devices(list(self.devices), {"load_config": load_config})
+
+
+def cache_dir() -> Path | None:
+    """Where compiled models are cached (start-up 1.5 s -> well under 1 s on a second run):
+    $MONODIST_CACHE or ~/.cache/monodist, then openvino/; None if it cannot be made."""
+    root = os.environ.get("MONODIST_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "monodist"
+    )
+    path = Path(root) / "openvino"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    return path
+
+
+@functools.cache
+def _register(ort: ModuleType, library: str) -> None:
+    """onnxruntime refuses a second registration of one name: once per process."""
+    ort.register_execution_provider_library(EP_NAME, library)
+
+
+@functools.cache
+def load(ort: ModuleType) -> OpenVinoCpu:
+    """Register the plugin with onnxruntime (once per process) and find its CPU device."""
+    try:
+        import onnxruntime_ep_openvino as plugin
+    except ImportError:
+        reason = f"the OpenVINO plugin is not installed ({INSTALL_HINT})"
+        raise OpenVinoUnavailable(reason, installed=False) from None
+    if not hasattr(ort, "register_execution_provider_library"):
+        reason = f"onnxruntime {ort.__version__} is too old for plugin providers"
+        raise OpenVinoUnavailable(reason, installed=True)
+    try:
+        _register(ort, plugin.get_library_path())
+        devices = [d for d in ort.get_ep_devices() if d.ep_name == EP_NAME]
+    except Exception as exc:  # onnxruntime raises its own types, the plugin FileNotFoundError
+        reason = f"the OpenVINO plugin cannot load: {exc}"
+        raise OpenVinoUnavailable(reason, installed=True) from None
+    cpus = [d for d in devices if str(d.device.type).rsplit(".", 1)[-1] == "CPU"]
+    if not cpus:
+        raise OpenVinoUnavailable("the OpenVINO plugin found no CPU device", installed=True)
+    meta = dict(cpus[0].ep_metadata)
+    capabilities = frozenset(meta.get("OPTIMIZATION_CAPABILITIES", "").split())
+    return OpenVinoCpu(tuple(cpus[:1]), meta.get("FULL_DEVICE_NAME", "CPU"), capabilities)
+
+
+def for_device(ort: ModuleType, device: str) -> OpenVinoCpu | None:
+    """The OpenVINO CPU device a session for `device` ("openvino" or "auto") should use.
+
+    openvino: the device, or a MonodistError (exit 2) saying how to install the plugin or why
+    it failed to load. auto: the device only where it runs bf16; None otherwise, with a one-line
+    notice when the plugin is installed but cannot load (not installed: silently the CPU
+    provider, the plain install's normal case).
+    """
+    try:
+        found = load(ort)
+    except OpenVinoUnavailable as exc:
+        if device == "openvino":
+            raise MonodistError(f"--device openvino: {exc}", exit_code=2) from None
+        if exc.installed:
+            _log.warning("%s; --device auto uses the CPU provider", exc)
+        return None
+    if device == "auto" and not found.bf16:
+        return None  # fp32 under OpenVINO: no faster than the CPU provider (module docstring)
+    return found
