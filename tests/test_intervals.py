@@ -311,3 +311,24 @@ def test_label_shows_the_interval_where_it_matters() -> None:
     assert distance_text(18.0) == "18.0 m"  # no interval: as before
     assert distance_text(math.nan, 1.0, 2.0) == ""
     assert box_label("car", 0.87, 12.3, 4, 3.1, 11.2, 13.4) == "#4 car 0.87 12.3 m +-1.1 TTC 3.1 s"
+
+
+def test_detector_boxes_carry_their_own_noise_into_the_interval() -> None:
+    """A detection's interval is wider than the same box's as a label: the box itself is off by
+    a few pixels (BoxNoise, fitted for the shipped detector), most for small boxes."""
+    import cv2
+
+    from monodist.depth.interval import box_noise
+    from monodist.detector import OnnxDetector, default_model_path
+
+    noise = box_noise()
+    assert noise is not None and noise.log_std(10.0) >= noise.log_std(100.0) > 0
+    image = cv2.imread(str(DATA / "kitti/image_2/000001.png"))
+    found = OnnxDetector(default_model_path("fp32"))(image)
+    assert len(found) and (found.data["box_log_std"] > 0).all()
+    labelled = found.with_data(box_log_std=np.zeros(len(found), np.float32))
+    method = get_method("fused")
+    wh = (image.shape[1], image.shape[0])
+    det, lab = method(found, KITTI, wh), method(labelled, KITTI, wh)
+    np.testing.assert_allclose(det.depth_m, lab.depth_m)  # the point does not move
+    assert ((det.depth_hi_m - det.depth_lo_m) > (lab.depth_hi_m - lab.depth_lo_m)).all()

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from monodist.depth.interval import box_noise
 from monodist.detections import Detections
 from monodist.errors import MonodistError
 from monodist.metadata import FORMAT, ModelMetadata
@@ -311,7 +312,12 @@ class OnnxDetector:
         boxes = box.to_frame(xyxy[keep])
         # Boxes that lay wholly in the padding collapse to zero size when clipped: drop them.
         real = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
-        return Detections(boxes[real], score[keep][real], class_id[keep][real], self.names)
+        dets = Detections(boxes[real], score[keep][real], class_id[keep][real], self.names)
+        noise = box_noise()
+        if noise is None:
+            return dets
+        # how much the box's own error adds to its depth's, from its height in network pixels
+        return dets.with_data(box_log_std=noise.log_std(dets.height * box.scale).astype(np.float32))
 
 
 def _protobuf_fields(data: memoryview) -> dict[int, list[int | memoryview]]:

@@ -227,14 +227,47 @@ def person_boxes(names: tuple[str, ...], class_id: np.ndarray) -> np.ndarray:
 @functools.cache
 def shipped(method: str) -> IntervalCalibration:
     """The shipped calibration of `method` ("pinhole" or "ground"); Gaussian if none ships."""
-    path = resources.files("monodist.models").joinpath(SHIPPED_FILE)
-    try:
-        tables = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        return gaussian(f"no {SHIPPED_FILE} in this installation")
+    tables = _shipped_tables()
     if method not in tables:
         return gaussian(f"{SHIPPED_FILE} has no {method} calibration")
     return IntervalCalibration.from_json(tables[method])
+
+
+@dataclass(frozen=True)
+class BoxNoise:
+    """How much a detector's box adds to the depth error, as a std of log depth: hypot(floor,
+    px / h) for a box h network-input pixels tall (its edges off by about `px` pixels, plus a
+    share `floor` of its height). The tables above are fitted on labelled boxes; a detector's
+    boxes are noisier (most for small, far boxes), so its boxes carry this in
+    `data["box_log_std"]` and their sigma grows to hypot(sigma, box_log_std) before the
+    quantiles apply."""
+
+    floor: float
+    px: float
+    source: str = ""
+
+    def log_std(self, height_px: np.ndarray) -> np.ndarray:
+        return np.hypot(self.floor, self.px / np.maximum(np.asarray(height_px, np.float64), 1.0))
+
+    def to_json(self) -> dict:
+        return {"floor": self.floor, "px": self.px, "source": self.source}
+
+
+def _shipped_tables() -> dict:
+    path = resources.files("monodist.models").joinpath(SHIPPED_FILE)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        return {}
+
+
+@functools.cache
+def box_noise() -> BoxNoise | None:
+    """The detector box noise measured for the shipped detector (None where none ships)."""
+    data = _shipped_tables().get("detections")
+    if data is None:
+        return None
+    return BoxNoise(float(data["floor"]), float(data["px"]), str(data.get("source", "")))
 
 
 def fields_for(

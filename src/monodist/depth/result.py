@@ -33,7 +33,9 @@ def with_depth(
 
     `log_std` (N,) is the method's std of log depth (inf: no idea, NaN: no answer); it is also
     kept in `data["depth_log_std"]` for methods that fuse cues, and the interval's quantiles at
-    every stored level in `data["depth_quantiles"]` (N, K) for the reliability figures.
+    every stored level in `data["depth_quantiles"]` (N, K) for the reliability figures. Boxes
+    from a detector carry `data["box_log_std"]`, which widens their interval
+    (`monodist.depth.interval.BoxNoise`).
     """
     z = np.asarray(depth, dtype=np.float64)
     u = 0.5 * (dets.xyxy[:, 0] + dets.xyxy[:, 2])
@@ -42,7 +44,10 @@ def with_depth(
     y = (v - intrinsics.cy) * z / intrinsics.fy
     truncated = dets.truncated | border_truncated(dets.xyxy, frame_wh)
     person = person_boxes(dets.names, dets.class_id)
-    interval = fields_for(z, log_std, truncated, person, calibration)
+    sigma = np.asarray(log_std, np.float64)
+    if "box_log_std" in dets.data:  # a detector's box: its own noise on top (BoxNoise)
+        sigma = np.hypot(sigma, dets.data["box_log_std"])
+    interval = fields_for(z, sigma, truncated, person, calibration)
     return dets.with_fields(
         distance_m=np.sqrt(x**2 + y**2 + z**2),
         depth_m=z,
