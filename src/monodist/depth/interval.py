@@ -21,6 +21,10 @@ quantiles are capped at 0 and the upper ones floored at 0, so lo <= Z <= hi alwa
 interval is the 90 % one, the others serve the reliability plot of `monodist eval`. Without a
 calibration (a regressor written by an older `train-distance`) the fallback is the Gaussian of
 the method's own sigma, flagged `calibrated=False`.
+
+The tables are fitted on labelled boxes. A detector's boxes are a few pixels off as well, so
+they carry a `BoxNoise` (measured for the shipped detector) that widens their sigma before the
+quantiles apply (docs/distance-intervals.md).
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from statistics import NormalDist
 
@@ -48,7 +52,7 @@ CLASS_GROUPS = ("vehicle", "person")  # person: Pedestrian, Person_sitting, Cycl
 CUT_NAMES = ("whole", "cut")
 _PERSONS = frozenset({"Pedestrian", "Person_sitting", "Cyclist"})
 MIN_COUNT = 40
-SHIPPED_FILE = "intervals.json"  # pinhole and ground calibrations, in monodist.models
+SHIPPED_FILE = "intervals.json"  # pinhole's and ground's tables, the box noise; monodist.models
 
 
 def level_columns(level: float) -> tuple[int, int]:
@@ -73,7 +77,6 @@ class IntervalCalibration:
     edges: tuple[float, ...] = DEPTH_EDGES_M
     calibrated: bool = True
     source: str = ""
-    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         shape = (len(CLASS_GROUPS), len(CUT_NAMES), len(self.edges) + 1, len(QUANTILE_LEVELS))
@@ -115,7 +118,6 @@ class IntervalCalibration:
             "quantiles": np.round(self.quantiles, 4).tolist(),
             "counts": self.counts.tolist(),
             "source": self.source,
-            **self.extra,
         }
 
     @classmethod

@@ -242,20 +242,20 @@ class Tracker:
             # 90 % intervals of the filter's Gaussian state; the depth's lower end stops at the
             # filter's floor, like the state itself
             half = Z90 * math.sqrt(max(f.p00, 0.0))
+            near = max(f.z - half, MIN_DEPTH_M)
             closing = -f.v
             ttc = self._ttc(f)
             values = {
                 "depth_smooth_m": f.z,
-                "depth_smooth_lo_m": max(f.z - half, MIN_DEPTH_M),
+                "depth_smooth_lo_m": near,
                 "depth_smooth_hi_m": f.z + half,
                 "closing_speed_mps": closing,
                 "closing_speed_std_mps": f.speed_std,
                 "ttc_s": ttc,
-                # the soonest the interval allows: nearest depth at the fastest closing speed
-                "ttc_lo_s": max(f.z - half, MIN_DEPTH_M) / (closing + Z90 * f.speed_std),
+                # the soonest the intervals allow: the near end at the fastest closing speed,
+                # only from a settled filter, as ttc_s
+                "ttc_lo_s": near / (closing + Z90 * f.speed_std) if math.isfinite(ttc) else ttc,
             }
-            if not math.isfinite(ttc):
-                values["ttc_lo_s"] = math.nan  # only from a settled filter, as ttc_s
             for name, value in values.items():
                 fields[name][d] = value
         return dets.with_data(track_id=track_id, **fields)
