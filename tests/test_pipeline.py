@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import shutil
+import threading
 from pathlib import Path
 
 import cv2
@@ -265,6 +266,8 @@ def test_ctrl_c_keeps_finished_frames(
     rows = read_rows(out / "detections.csv")
     assert sorted({r["frame"] for r in rows}) == ["0", "1"]
     assert summary.line().startswith("interrupted: 2 frames")
+    # the video was read ahead by a thread (monodist.io.prefetch): it stopped with the run
+    assert not any(t.name == "monodist-prefetch" for t in threading.enumerate())
 
 
 def test_unusual_images_are_processed(

@@ -45,6 +45,7 @@ from monodist.annotate import BoxAnnotator
 from monodist.detections import Detections
 from monodist.distance import DistanceMethod
 from monodist.errors import MonodistError, OutputError
+from monodist.io.prefetch import Prefetch
 from monodist.io.sinks import FrameResult, Sink
 from monodist.io.sources import DEFAULT_FPS, MAX_PIXELS, Frame, FrameSource, open_source
 from monodist.names import printable
@@ -55,6 +56,8 @@ if TYPE_CHECKING:
     from monodist.track.stage import TrackingOptions
 
 _log = logging.getLogger(__name__)
+
+PREFETCHED = frozenset({"images", "video"})  # source kinds read ahead by a thread
 
 
 class Detector(Protocol):
@@ -267,16 +270,20 @@ def _run_source(
         from monodist.track.stage import TrackingStage
 
         track = TrackingStage(stages.tracking, source.output_fps)
+    # files and videos: the next frame is decoded while this one runs (monodist.io.prefetch);
+    # a live source has its own reader thread
+    frames = Prefetch(source) if source.kind in PREFETCHED else contextlib.nullcontext(source)
     try:
-        for frame in source:
-            first = summary.frames == 0
-            result = _process(frame, source, report.stem, stages, track, first=first)
-            for sink in stages.sinks:
-                sink.write(result)
-            report.frames += 1
-            report.boxes += len(result.detections)
-            if bar is not None:
-                bar.update(1)
+        with frames as ahead:
+            for frame in ahead:
+                first = summary.frames == 0
+                result = _process(frame, source, report.stem, stages, track, first=first)
+                for sink in stages.sinks:
+                    sink.write(result)
+                report.frames += 1
+                report.boxes += len(result.detections)
+                if bar is not None:
+                    bar.update(1)
     finally:
         source.close()  # a live source: stop its reader thread, release the capture
         for sink in stages.sinks:

@@ -1,0 +1,78 @@
+"""Read the next frames while the current one is processed: one reader thread, a bounded queue.
+
+Decoding a frame (a PNG, an H.264 frame) and running the model both release the GIL, so on two
+cores a reader thread hides most of the decode behind the model. The queue holds at most
+`depth` frames, so memory stays flat however long the video. Frames come out in order; an
+exception the source raises comes out where it happened, after the frames before it. Leaving
+the `with` block (the end, a break, an error, Ctrl-C) stops the reader and waits for it, so the
+source can be closed safely afterwards. Live sources have their own reader (monodist.io.live)
+and are not wrapped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import threading
+from collections.abc import Iterable, Iterator
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+_END = object()  # the source is exhausted
+_POLL_S = 0.1  # how often a blocked reader checks whether it should stop
+
+
+class _Raised:
+    def __init__(self, error: BaseException) -> None:
+        self.error = error
+
+
+class Prefetch(Generic[T]):
+    """`with Prefetch(frames, depth) as ahead: for frame in ahead: ...`"""
+
+    def __init__(self, items: Iterable[T], depth: int = 2) -> None:
+        if depth < 1:
+            raise ValueError(f"prefetch depth must be >= 1, got {depth}")
+        self._items = items
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._read, name="monodist-prefetch", daemon=True)
+
+    def _put(self, item: object) -> bool:
+        """Queue `item` unless asked to stop first; whether it was queued."""
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=_POLL_S)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _read(self) -> None:
+        try:
+            for item in self._items:
+                if not self._put(item):
+                    return
+            self._put(_END)
+        except BaseException as error:  # handed to the consumer, raised there
+            self._put(_Raised(error))
+
+    def __enter__(self) -> Prefetch[T]:
+        self._thread.start()
+        return self
+
+    def __iter__(self) -> Iterator[T]:
+        while True:
+            item = self._queue.get()
+            if item is _END:
+                return
+            if isinstance(item, _Raised):
+                raise item.error
+            yield item
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        while self._thread.is_alive():  # free a reader blocked on a full queue
+            with contextlib.suppress(queue.Empty):
+                self._queue.get_nowait()
+            self._thread.join(_POLL_S)

@@ -1,0 +1,78 @@
+"""The frame prefetch queue: order, bounded read-ahead, errors where they happened, and a clean
+stop (no hung reader) on a break, an error or Ctrl-C."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from monodist.io.prefetch import Prefetch
+
+
+class Counting:
+    """An iterable that records how far it has been read, optionally failing at `fail_at`."""
+
+    def __init__(self, n: int, fail_at: int | None = None, delay: float = 0.0) -> None:
+        self.n, self.fail_at, self.delay = n, fail_at, delay
+        self.read = 0
+        self.thread: threading.Thread | None = None
+
+    def __iter__(self) -> Iterator[int]:
+        self.thread = threading.current_thread()
+        for i in range(self.n):
+            if i == self.fail_at:
+                raise ValueError(f"frame {i} is broken")
+            time.sleep(self.delay)
+            self.read += 1
+            yield i
+
+
+def test_items_come_in_order_from_another_thread() -> None:
+    source = Counting(50)
+    with Prefetch(source, depth=3) as ahead:
+        assert list(ahead) == list(range(50))
+    assert source.thread is not threading.current_thread()
+
+
+def test_read_ahead_is_bounded() -> None:
+    source = Counting(1000)
+    with Prefetch(source, depth=2) as ahead:
+        first = next(iter(ahead))
+        time.sleep(0.3)  # the reader runs ahead as far as the queue lets it
+        assert first == 0 and source.read <= 1 + 2 + 1  # taken + queued + one in hand
+    assert source.read < 10
+
+
+def test_an_error_comes_out_after_the_frames_before_it() -> None:
+    got = []
+    with pytest.raises(ValueError, match="frame 3 is broken"), Prefetch(Counting(10, 3)) as ahead:
+        for item in ahead:
+            got.append(item)
+    assert got == [0, 1, 2]
+
+
+def test_leaving_early_stops_the_reader() -> None:
+    source = Counting(10_000, delay=0.001)
+    with Prefetch(source, depth=2) as ahead:
+        for item in ahead:
+            if item == 5:
+                break
+    assert source.thread is not None and not source.thread.is_alive()
+    assert source.read < 20
+
+
+def test_ctrl_c_in_the_consumer_stops_the_reader() -> None:
+    source = Counting(10_000, delay=0.001)
+    with pytest.raises(KeyboardInterrupt), Prefetch(source) as ahead:
+        for item in ahead:
+            if item == 3:
+                raise KeyboardInterrupt
+    assert source.thread is not None and not source.thread.is_alive()
+
+
+def test_depth_must_be_positive() -> None:
+    with pytest.raises(ValueError, match="depth"):
+        Prefetch([], depth=0)
