@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 
 from monodist.camera import load_calib
+from monodist.cpu import cpu_features
 from monodist.detector import OnnxDetector
 from monodist.distance import pinhole
 from monodist.postprocess import batched_nms, decode
@@ -215,12 +216,14 @@ def main() -> None:
         }
 
     print(
-        f"frame {args.frame}.png, threads {args.threads or 'default'}, conf {args.conf}: "
-        "frames/s, median block (best block); % = median of paired ratios to the model"
+        f"CPU {cpu_features().describe()}; frame {args.frame}.png, threads "
+        f"{args.threads or 'default'}, conf {args.conf}: frames/s, median block (best block); "
+        "% = median of paired ratios to the model"
     )
     print_tables(results)
     if args.json:
         meta = {"frame": args.frame, "threads": args.threads, "conf": args.conf}
+        meta["cpu"] = cpu_features().describe()
         args.json.write_text(json.dumps({"settings": meta, "results": results}, indent=2))
 
 
