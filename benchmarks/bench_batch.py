@@ -21,6 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from monodist.cpu import cpu_features
+
 SHARED_VIDEO = Path(__file__).resolve().parents[2] / "shared" / "data" / "video"
 
 
@@ -55,7 +57,7 @@ def main() -> None:
         if args.ray:
             configs.append((f"ray, {cores} workers", ["--engine", "ray", "--workers", str(cores),
                                                        "--threads", "1"]))  # fmt: skip
-        print(f"{cores} cores; {args.copies} x 3 clips")
+        print(f"CPU {cpu_features().describe()}, {cores} cores; {args.copies} x 3 clips")
         print("| engine | inputs | frames | seconds | frames/s | inputs/min |")
         print("|---|---:|---:|---:|---:|---:|")
         for name, extra in configs:

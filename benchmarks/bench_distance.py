@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from monodist.camera import Intrinsics
+from monodist.cpu import cpu_features
 from monodist.depth.dataset import (
     LabelBoxes,
     is_holdout,
@@ -284,7 +285,7 @@ def main() -> None:
         f"Learned model: {size / 1024:.1f} KiB; {speed['batch_boxes_per_s']:,} boxes/s in one "
         f"batch of {speed['batch_boxes']}, {speed['per_frame_ms']} ms per frame of "
         f"{speed['mean_boxes_per_frame']} boxes ({speed['per_frame_boxes_per_s']:,} boxes/s), "
-        "features + onnxruntime on CPU.",
+        f"features + onnxruntime on CPU ({cpu_features().describe()}).",
     ]
     if args.cv:
         cv = result["cv_learned"]

@@ -27,6 +27,7 @@ import numpy as np
 
 from monodist import kitti
 from monodist.camera import load_calib
+from monodist.cpu import cpu_features
 from monodist.depth.metrics import depth_metrics
 from monodist.detections import Detections
 from monodist.distance import get_method
@@ -110,6 +111,7 @@ def main() -> None:
         f"closing speed, Cars within 30 m: RMSE {rmse:.2f} m/s over {len(true_v)} boxes "
         f"(labelled speeds: std {true_v.std():.2f} m/s)"
     )
+    print(f"CPU {cpu_features().describe()}:")
     print(f"tracking time on these frames: {1000 * seconds / steps:.3f} ms per frame")
     print(f"tracking time, 30 objects: {1000 * time_30_objects():.3f} ms per frame")
 
