@@ -83,23 +83,37 @@ def _providers(device: str, available: Sequence[str]) -> tuple[list[Any], bool]:
     raise MonodistError(f"unknown device {device!r}; use cpu, openvino, cuda, cuda:N or auto")
 
 
-def _open_session(model: Path, device: str = "cpu", threads: int | None = None) -> Any:
-    """One onnxruntime InferenceSession, with its providers checked.
+def resolve_device(device: str) -> str:
+    """ "openvino" where `auto` picks the OpenVINO plugin, else `device` as given.
 
     auto: CUDA where this onnxruntime has it, else OpenVINO where its plugin is installed and
-    the CPU runs it in bf16 (monodist.openvino), else the CPU provider.
+    the CPU runs it in bf16 (monodist.openvino), else the CPU provider. Resolved before the
+    model is chosen, so its precision can follow the device.
     """
+    if device.lower() != "auto":
+        return device
+    ort = import_onnxruntime()
+    if CUDA in ort.get_available_providers():
+        return device
+    from monodist.openvino import for_device
+
+    return "openvino" if for_device(ort, "auto") is not None else device
+
+
+def _open_session(model: Path, device: str = "cpu", threads: int | None = None) -> Any:
+    """One onnxruntime InferenceSession on `device` (see `resolve_device` for auto), with its
+    providers checked."""
     ort = import_onnxruntime()
     if not model.is_file():
         raise MonodistError("model file not found", path=model)
-    available = ort.get_available_providers()
-    name = device.lower()
+    device = resolve_device(device)
     openvino = None
-    if name == "openvino" or (name == "auto" and CUDA not in available):
+    if device.lower() == "openvino":
         from monodist.openvino import EP_NAME, for_device
 
-        openvino = for_device(ort, name)
-    providers, need_cuda = ([], False) if openvino else _providers(device, available)
+        openvino = for_device(ort, "openvino")
+    available = ort.get_available_providers()
+    providers, need_cuda = ([], False) if openvino is not None else _providers(device, available)
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL

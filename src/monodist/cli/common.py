@@ -109,18 +109,11 @@ def split_classes(value: str | None) -> list[str] | None:
 
 
 def resolve_device(device: Device) -> str:
-    """The device sessions open on: `auto` becomes "openvino" where it would pick the OpenVINO
-    plugin (monodist.openvino), so the model's precision can follow; else as given."""
-    if device is not Device.auto:
-        return device.value
-    from monodist.detector import CUDA
-    from monodist.openvino import for_device
-    from monodist.runtime import import_onnxruntime
+    """The device sessions open on (monodist.detector.resolve_device: auto may become
+    "openvino"), resolved before the model so its precision can follow."""
+    from monodist.detector import resolve_device as resolve
 
-    ort = import_onnxruntime()
-    if CUDA in ort.get_available_providers() or for_device(ort, "auto") is None:
-        return device.value
-    return Device.openvino.value
+    return resolve(device.value)
 
 
 def model_path(
