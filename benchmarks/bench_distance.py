@@ -36,6 +36,7 @@ import numpy as np
 
 from monodist.camera import Intrinsics
 from monodist.cpu import cpu_features
+from monodist.depth.calibrate import box_outputs
 from monodist.depth.dataset import (
     LabelBoxes,
     is_holdout,
@@ -48,7 +49,6 @@ from monodist.depth.fused import FusedDistance
 from monodist.depth.ground import KITTI_CAMERA_HEIGHT_M, GroundDistance, ground
 from monodist.depth.learned import LearnedDistance
 from monodist.depth.metrics import binned_metrics, depth_metrics
-from monodist.detections import Detections
 from monodist.distance import pinhole
 
 LABELS = Path("/work/shared/data/kitti/object/labels_only")
@@ -68,20 +68,8 @@ def run_methods(
     boxes: LabelBoxes, methods: dict[str, Callable]
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Per method, (N,) depth and depth_std of every box, each frame run as one Detections."""
-    depth = {name: np.full(len(boxes), np.nan) for name in methods}
-    std = {name: np.full(len(boxes), np.nan) for name in methods}
-    frames = boxes.frame.astype(str)
-    for frame in np.unique(frames):
-        idx = np.nonzero(frames == frame)[0]
-        b = boxes[idx]
-        k = Intrinsics(b.fx[0], b.fy[0], b.cx[0], b.cy[0], source=frame)
-        wh = (int(b.frame_w[0]), int(b.frame_h[0]))
-        dets = Detections(b.xyxy, np.ones(len(b)), b.cls, CLASSES)
-        for name, method in methods.items():
-            out = method(dets, k, wh)
-            depth[name][idx] = out.depth_m
-            std[name][idx] = out.depth_std_m
-    return depth, std
+    out = box_outputs(boxes, methods)
+    return {n: o["depth"] for n, o in out.items()}, {n: o["std"] for n, o in out.items()}
 
 
 def camera_height_study(

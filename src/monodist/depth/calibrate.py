@@ -49,8 +49,8 @@ def box_outputs(
 ) -> dict[str, dict[str, np.ndarray]]:
     """Each method's fields for every box, each frame run as one Detections (as `detect` does).
 
-    Per method: depth, log_std (its std of log depth), cut (border-truncated), lo, hi (90 %)
-    and quantiles (N, K), in the order of `boxes`.
+    Per method: depth, log_std (its std of log depth), std (depth_std_m), cut
+    (border-truncated), lo, hi (90 %) and quantiles (N, K), in the order of `boxes`.
     """
     n = len(boxes)
     out: dict[str, dict[str, np.ndarray]] = {}
@@ -66,6 +66,7 @@ def box_outputs(
             fields = {
                 "depth": r.depth_m,
                 "log_std": r.data["depth_log_std"],
+                "std": r.depth_std_m,
                 "cut": r.truncated,
                 "lo": r.depth_lo_m,
                 "hi": r.depth_hi_m,
