@@ -118,6 +118,10 @@ def _open_session(model: Path, device: str = "cpu", threads: int | None = None) 
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.inter_op_num_threads = 1
+    # Worker threads that spin after each run take the core the frame reader (monodist.io.
+    # prefetch) needs: off, detect read a PNG sequence 1.11x faster on 2 cores, the bare model
+    # no slower (docs/performance.md).
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     if threads is not None:
         if threads < 1:
             raise MonodistError(f"threads must be at least 1, got {threads}")
