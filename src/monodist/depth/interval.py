@@ -81,7 +81,7 @@ class IntervalCalibration:
     def __post_init__(self) -> None:
         shape = (len(CLASS_GROUPS), len(CUT_NAMES), len(self.edges) + 1, len(QUANTILE_LEVELS))
         q = np.asarray(self.quantiles, np.float64)
-        if q.shape != shape or np.isnan(q).any() or (np.diff(q, axis=-1) < 0).any():
+        if q.shape != shape or np.isnan(q).any() or (q[..., 1:] < q[..., :-1]).any():
             raise ValueError(f"interval quantiles must be a sorted {shape} table")
         object.__setattr__(self, "quantiles", q)
         object.__setattr__(self, "counts", np.asarray(self.counts, np.int64).reshape(shape[:3]))
