@@ -549,3 +549,25 @@ def test_calibration_lookup_survives_a_folder_that_cannot_be_searched(
     monkeypatch.setattr(Path, "is_file", is_file)
     [item] = discover(root).inputs
     assert item.calib == root.resolve() / "calib.txt"
+
+
+def test_batch_runs_on_the_openvino_plugin_or_says_how_to_install_it(
+    tmp_path: Path, model: Path
+) -> None:
+    root = tmp_path / "root"
+    image_folder(root / "seq", 2)
+    shutil.copy(KITTI_CALIB, root / "calib.txt")
+    try:
+        import onnxruntime_ep_openvino  # noqa: F401
+    except ImportError:
+        result = batch(root, "--out", tmp_path / "out", "--model", model, "--device", "openvino")
+        assert result.exit_code == 2 and "monodist[openvino]" in result.output
+        return
+    out = tmp_path / "out"
+    args = ("--model", model, "--workers", "1", "-q")
+    assert batch(root, "--out", out, "--device", "openvino", *args).exit_code == 0
+    assert batch(root, "--out", tmp_path / "cpu", "--device", "cpu", *args).exit_code == 0
+    (ov,), (cpu,) = outputs(out).values(), outputs(tmp_path / "cpu").values()
+    assert ov.splitlines()[0] == cpu.splitlines()[0] and len(ov.splitlines()) == len(
+        cpu.splitlines()
+    )

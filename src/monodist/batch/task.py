@@ -63,6 +63,7 @@ class DetectOptions:
     save_video: bool = False
     save_labels: str | None = None  # "kitti": OUT/<input>/labels/<stem>/<frame>.txt
     threads: int = 1  # onnxruntime intra-op threads per worker
+    device: str = "cpu"  # what runs the model (monodist.detector: cpu, openvino, cuda, auto)
     tracking: TrackingOptions | None = None
     events: bool = True  # with tracking: OUT/<input>/events.csv and events/ (monodist.io.events)
 
@@ -185,6 +186,7 @@ def _stages(options: DetectOptions) -> tuple:
         iou=options.iou,
         classes=options.classes,
         threads=options.threads,
+        device=options.device,
     )
     method = get_method(options.distance, options.camera_height_m, options.distance_model)
     return detector, method

@@ -13,6 +13,7 @@ from monodist.cli.common import (
     max_pixels,
     model_path,
     quiet_opencv,
+    resolve_device,
     split_classes,
     tracking_options,
     user_errors,
@@ -28,6 +29,8 @@ from monodist.cli.options import (
     ClassesOpt,
     ConfOpt,
     DebugOpt,
+    Device,
+    DeviceOpt,
     DistanceModelOpt,
     DistanceName,
     DistanceOpt,
@@ -112,6 +115,7 @@ def batch(
             rich_help_panel=MODEL,
         ),
     ] = None,
+    device: DeviceOpt = Device.cpu,
     engine: Annotated[
         Engine, typer.Option(help="local processes or Ray tasks.", rich_help_panel=MODEL)
     ] = Engine.local,
@@ -177,7 +181,8 @@ def batch(
         cores = default_workers()
         n_workers = workers or cores
         split = split_classes(classes)
-        model_file, chosen = model_path(model, precision)
+        device_name = resolve_device(device)
+        model_file, chosen = model_path(model, precision, device_name)
         options = DetectOptions(
             model=model_file.resolve(),
             precision=chosen,
@@ -197,6 +202,7 @@ def batch(
             save_video=save_video,
             save_labels=None if save_labels is None else save_labels.value,
             threads=threads or max(1, cores // n_workers),
+            device=device_name,
             tracking=tracking,
             events=resolve_events(events, tracking is not None),
         )
