@@ -47,6 +47,7 @@ QUANTILE_LEVELS: tuple[float, ...] = tuple(
     sorted(round((1 + sign * lv) / 2, 3) for lv in CENTRAL_LEVELS for sign in (-1, 1))
 )
 LEVEL = 0.9  # the interval written to the CSV and drawn on frames
+Z90 = NormalDist().inv_cdf((1 + LEVEL) / 2)  # half-width of a Gaussian LEVEL interval, in stds
 DEPTH_EDGES_M: tuple[float, ...] = (10.0, 20.0, 40.0)  # regimes by predicted depth
 CLASS_GROUPS = ("vehicle", "person")  # person: Pedestrian, Person_sitting, Cyclist
 CUT_NAMES = ("whole", "cut")
@@ -287,5 +288,5 @@ def fields_for(
     lo, hi = quantiles[:, lo_i], quantiles[:, hi_i]
     z = np.asarray(depth, np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
-        std = z * np.log(hi / lo) / (2 * NormalDist().inv_cdf((1 + LEVEL) / 2))
+        std = z * np.log(hi / lo) / (2 * Z90)
     return {"depth_lo_m": lo, "depth_hi_m": hi, "depth_std_m": std, "quantiles": quantiles}

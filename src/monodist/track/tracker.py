@@ -30,12 +30,12 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from statistics import NormalDist
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from monodist.ap import box_iou
+from monodist.depth.interval import Z90
 from monodist.detections import Detections
 from monodist.distance import kitti_class
 from monodist.track.kalman import MIN_DEPTH_M, BoxKalman, DepthKalman, xyah_to_xyxy
@@ -53,7 +53,6 @@ TRACK_FIELDS = (
     "ttc_s",
     "ttc_lo_s",
 )
-Z90 = NormalDist().inv_cdf(0.95)  # half-width of a Gaussian 90 % interval, in stds
 _GROUP = {"Car": 0, "Van": 0, "Truck": 0, "Tram": 0, "Pedestrian": 1, "Person_sitting": 1}
 _GROUP |= {"Cyclist": 2}
 
