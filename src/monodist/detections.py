@@ -8,6 +8,7 @@ track ids, ...) are NaN / -1 until filled, so a sink can always write every colu
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -112,11 +113,13 @@ class Detections:
     def height(self) -> np.ndarray:
         return self.xyxy[:, 3] - self.xyxy[:, 1]
 
-    @property
+    # Cached (the instance never changes): the CSV sink asks for box i's end row by row, and a
+    # plain property rebuilt the whole array for every row.
+    @functools.cached_property
     def distance_lo_m(self) -> np.ndarray:
         return self._distance_at(self.depth_lo_m)
 
-    @property
+    @functools.cached_property
     def distance_hi_m(self) -> np.ndarray:
         return self._distance_at(self.depth_hi_m)
 
