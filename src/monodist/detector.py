@@ -229,6 +229,7 @@ class OnnxDetector:
             raise MonodistError(f"max_det must be at least 1, got {max_det}")
         self.model_path = model
         self._session = _open_session(model, device, threads)
+        self._box_noise = box_noise()  # monodist.depth.interval.BoxNoise, read once
         self.providers: list[str] = list(self._session.get_providers())
         # what runs the model, for the run summary: 'CPU provider', 'OpenVINO bf16', 'CUDA'
         self.backend = _BACKENDS.get(self.providers[0], self.providers[0])
@@ -331,11 +332,11 @@ class OnnxDetector:
         # Boxes that lay wholly in the padding collapse to zero size when clipped: drop them.
         real = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
         dets = Detections(boxes[real], score[keep][real], class_id[keep][real], self.names)
-        noise = box_noise()
-        if noise is None:
+        if self._box_noise is None:
             return dets
         # how much the box's own error adds to its depth's, from its height in network pixels
-        return dets.with_data(box_log_std=noise.log_std(dets.height * box.scale).astype(np.float32))
+        noise = self._box_noise.log_std(dets.height * box.scale)
+        return dets.with_data(box_log_std=noise.astype(np.float32))
 
 
 def _protobuf_fields(data: memoryview) -> dict[int, list[int | memoryview]]:
