@@ -598,3 +598,26 @@ def test_prepare_frame_undistorts_and_drops_coefficients() -> None:
     kitti = CalibrationSource.from_options(OBJECT)
     same, _ = kitti.prepare_frame(frame, Path("000001.png"))
     assert same is frame
+
+
+def test_undistort_straight_to_a_smaller_size_matches_undistort_then_resize() -> None:
+    """One remap to the network's size gives the frame a remap of the whole one and a resize
+    give, with the pinhole camera scaled to it."""
+    rng = np.random.default_rng(0)
+    # smooth content, so bilinear sampling at either resolution sees the same picture
+    small = rng.integers(0, 255, (45, 80, 3), dtype=np.uint8)
+    frame = cv2.resize(small, (1280, 720), interpolation=cv2.INTER_CUBIC)
+    source = CalibrationSource.from_options(UDACITY)
+    whole, _ = source.prepare_frame(frame)
+    direct, intr = source.prepare_frame(frame, size=(640, 360))
+    assert direct.shape == (360, 640, 3)
+    assert intr.image_size == (640, 360) and intr.dist_coeffs == ()
+    assert intr.fx == pytest.approx(1156.4576003415962 / 2)
+    resized = cv2.resize(whole, (640, 360), interpolation=cv2.INTER_AREA)
+    inner = (slice(20, -20), slice(20, -20))  # the black border strips differ by a pixel
+    diff = np.abs(direct[inner].astype(int) - resized[inner].astype(int))
+    assert diff.mean() < 2.0
+    # nothing to undistort: the frame comes back untouched, at its size
+    kitti = CalibrationSource.from_options(OBJECT)
+    same, kintr = kitti.prepare_frame(frame, Path("000001.png"), size=(640, 360))
+    assert same is frame and kintr.image_size == (1280, 720)

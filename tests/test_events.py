@@ -260,6 +260,29 @@ def test_events_need_tracking() -> None:
 # the batch index
 
 
+def test_thumbnail_of_a_frame_undistorted_at_network_size(tmp_path: Path) -> None:
+    """A frame handed over smaller than the frame its boxes are in (undistorted straight to the
+    network's size) gives the same thumbnail: the box is scaled onto the smaller image."""
+    from monodist.camera import Intrinsics
+
+    camera = Intrinsics(1000.0, 1000.0, 639.5, 359.5, image_size=(1280, 720))
+    frames = simulated_frames()
+    thumbs = []
+    for name, size in (("whole", (1280, 720)), ("small", (640, 360))):
+        source = FrameSource("drive.mp4", "drive", FPS)
+        with EventSink(tmp_path / name / "events.csv") as sink:
+            sink.begin_source(source, "drive")
+            for frame, dets in frames:
+                image = cv2.resize(frame.image, size, interpolation=cv2.INTER_AREA)
+                shown = Frame(image, frame.index, frame.time_s, None)
+                sink.write(FrameResult(source, "drive", shown, dets, intrinsics=camera))
+            sink.end_source()
+        [row] = read_rows(tmp_path / name / "events.csv")
+        thumbs.append(cv2.imread(str(tmp_path / name / row["thumbnail"])).astype(int))
+    assert thumbs[0].shape == thumbs[1].shape == (360, 640, 3)
+    assert np.abs(thumbs[0] - thumbs[1]).mean() < 1.0
+
+
 def test_index_prefixes_thumbnails_and_skips_unreadable_files(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

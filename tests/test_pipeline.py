@@ -301,3 +301,36 @@ def test_unique_stem() -> None:
         "a_3",
         "a_2_2",
     ]
+
+
+def test_distorted_frames_undistort_at_network_size_unless_a_sink_draws(
+    tmp_path: Path, detector: OnnxDetector
+) -> None:
+    """Without drawing sinks, a frame with lens distortion is undistorted straight to the size
+    the detector shrinks it to; the boxes still come out in the whole frame's pixels, the same
+    as when the whole frame is undistorted for drawing."""
+    calib = CalibrationSource.from_options(
+        Path(__file__).parent / "data" / "calib" / "udacity_highway_1280x720.intrinsics.json"
+    )
+    image = tmp_path / "dashcam.png"
+    cv2.imwrite(str(image), cv2.resize(cv2.imread(str(KITTI_PNG)), (1280, 720)))
+    seen: list[tuple[int, ...]] = []
+
+    class Recording:
+        fitted_size = detector.fitted_size
+
+        def __call__(self, frame: np.ndarray):
+            seen.append(frame.shape)
+            return detector(frame)
+
+    fast, drawn = tmp_path / "fast", tmp_path / "drawn"
+    run([image], Recording(), calib, get_method("pinhole"), [CsvSink(fast / "d.csv")])
+    drawing = [*sinks(drawn), CsvSink(drawn / "d.csv")]
+    run([image], Recording(), calib, get_method("pinhole"), drawing)
+    assert seen == [(360, 640, 3), (720, 1280, 3)]
+    a, b = read_rows(fast / "d.csv"), read_rows(drawn / "d.csv")
+    assert len(a) == len(b) == 2
+    for ra, rb in zip(a, b, strict=True):
+        for k in ("x1", "y1", "x2", "y2"):
+            assert float(ra[k]) == pytest.approx(float(rb[k]), abs=0.2)
+        assert float(ra["distance_m"]) == pytest.approx(float(rb["distance_m"]), rel=1e-3)

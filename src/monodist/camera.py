@@ -797,12 +797,15 @@ class CalibrationSource:
         return intr.scaled_to(*size)
 
     def prepare_frame(
-        self, frame: np.ndarray, image_path: Path | None = None
+        self, frame: np.ndarray, image_path: Path | None = None, size: tuple[int, int] | None = None
     ) -> tuple[np.ndarray, Intrinsics]:
         """(frame, intrinsics) ready for detection and distance.
 
         The frame is undistorted when the calibration has distortion coefficients; the returned
-        intrinsics describe the returned frame (same fx, fy, cx, cy, no distortion left).
+        intrinsics describe the returned frame (no distortion left). size: (width, height) to
+        undistort straight into, when the frame is to be shrunk anyway (for the network): one
+        remap of the small frame instead of a remap of the whole one and a resize. A frame with
+        nothing to undistort comes back as it is, at its own size, whatever `size` says.
         """
         height, width = frame.shape[:2]
         intr = self.for_frame(image_path, width, height)
@@ -813,7 +816,8 @@ class CalibrationSource:
             if len(self._undistorters) >= 8:  # bound memory: each holds maps of a frame's size
                 self._undistorters.pop(next(iter(self._undistorters)))
             undistort = self._undistorters[intr] = Undistorter(intr)
-        return undistort(frame), replace(intr, dist_coeffs=())
+        out = undistort(frame, size)
+        return out, replace(intr, dist_coeffs=()).scaled_to(out.shape[1], out.shape[0])
 
     def _warn_aspect(self, source: str, calib: tuple[int, int], frame: tuple[int, int]) -> None:
         sx, sy = frame[0] / calib[0], frame[1] / calib[1]
@@ -848,27 +852,31 @@ class Undistorter:
 
     def __init__(self, intrinsics: Intrinsics) -> None:
         self.intrinsics = intrinsics
-        # (width, height) -> (map1, map2) in OpenCV's fixed-point CV_16SC2 format (fast remap).
-        self._maps: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        # (frame size, output size) -> (map1, map2) in OpenCV's fixed-point CV_16SC2 format
+        # (fast remap); sizes are (width, height).
+        self._maps: dict[tuple[tuple[int, int], tuple[int, int]], tuple[np.ndarray, ...]] = {}
 
     @property
     def active(self) -> bool:
         return self.intrinsics.has_distortion
 
-    def __call__(self, frame: np.ndarray) -> np.ndarray:
-        """The undistorted frame (same size, dtype and channels)."""
+    def __call__(self, frame: np.ndarray, size: tuple[int, int] | None = None) -> np.ndarray:
+        """The undistorted frame (same dtype and channels), at its own size or at `size`
+        (width, height): the pinhole camera of the output is the frame's, scaled to it."""
         if not self.active:
             return frame
         import cv2
 
         height, width = frame.shape[:2]
-        maps = self._maps.get((width, height))
+        out_size = (width, height) if size is None else (int(size[0]), int(size[1]))
+        maps = self._maps.get(((width, height), out_size))
         if maps is None:
             intr = self.intrinsics.scaled_to(width, height)
             k = intr.K
             dist = np.array(intr.dist_coeffs, dtype=np.float64)
-            maps = cv2.initUndistortRectifyMap(k, dist, None, k, (width, height), cv2.CV_16SC2)
-            self._maps[(width, height)] = maps
+            k_out = replace(intr, dist_coeffs=(), image_size=(width, height)).scaled_to(*out_size).K
+            maps = cv2.initUndistortRectifyMap(k, dist, None, k_out, out_size, cv2.CV_16SC2)
+            self._maps[((width, height), out_size)] = maps
         return cv2.remap(
             frame, maps[0], maps[1], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
         )

@@ -22,7 +22,7 @@ from monodist.detections import Detections
 from monodist.errors import MonodistError
 from monodist.metadata import FORMAT, ModelMetadata
 from monodist.postprocess import batched_nms, decode
-from monodist.preprocess import letterbox
+from monodist.preprocess import fitted_size, letterbox
 from monodist.runtime import import_onnxruntime
 
 CUDA = "CUDAExecutionProvider"
@@ -307,6 +307,11 @@ class OnnxDetector:
                 path=self.model_path,
             )
         return np.array(sorted({lookup[c.lower()] for c in classes}), np.int64)
+
+    def fitted_size(self, frame_hw: tuple[int, int]) -> tuple[int, int]:
+        """(width, height) a frame of `frame_hw` is resized to before it is padded for the model:
+        a frame handed over at that size skips the resize (see `monodist.preprocess`)."""
+        return fitted_size(frame_hw, self.letterbox_hw or self.imgsz, self.stride)
 
     def infer(self, tensor: np.ndarray) -> np.ndarray:
         """The raw session run: (1, 3, H, W) float32 -> (1, N, 5 + nc) rows."""

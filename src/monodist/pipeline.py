@@ -314,15 +314,32 @@ def _process(
     *,
     first: bool,
 ) -> FrameResult:
-    """One frame through undistortion, detection, distance and annotation."""
+    """One frame through undistortion, detection, distance and annotation.
+
+    When no sink draws on the frame, a frame with lens distortion is undistorted straight to the
+    size the detector shrinks it to (one remap of a quarter of the pixels for a 1280x720 frame,
+    instead of a remap and a resize); its boxes are then scaled back to frame pixels, so every
+    output is in the pixels of the whole undistorted frame either way.
+    """
+    h, w = frame.image.shape[:2]
+    fitted = getattr(stages.detector, "fitted_size", None)
+    small = fitted((h, w)) if stages.annotator is None and fitted is not None else None
     try:
-        image, intrinsics = stages.calibration.prepare_frame(frame.image, frame.path)
+        image, intrinsics = stages.calibration.prepare_frame(
+            frame.image, frame.path, small if small and small[0] < w else None
+        )
     except MonodistError as e:
         if first:  # nothing has been written yet: fail the whole run
             raise _CalibrationFailed(e) from None
         raise
-    h, w = image.shape[:2]
-    detections = stages.distance(stages.detector(image), intrinsics, (w, h))
+    detections = stages.detector(image)
+    if image.shape[:2] != (h, w):  # undistorted at the network's size: back to frame pixels
+        sx, sy = w / image.shape[1], h / image.shape[0]
+        detections = detections.with_fields(
+            xyxy=detections.xyxy * np.array([sx, sy, sx, sy], np.float32)
+        )
+        intrinsics = intrinsics.scaled_to(w, h)
+    detections = stages.distance(detections, intrinsics, (w, h))
     if track is not None:
         detections = track(detections, frame.time_s)
     annotated = None if stages.annotator is None else stages.annotator.annotate(image, detections)

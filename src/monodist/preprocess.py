@@ -61,6 +61,27 @@ def letterbox_shape(frame_hw: tuple[int, int], imgsz: int, stride: int = 32) -> 
     return up(h * gain), up(w * gain)
 
 
+def fitted_size(
+    frame_hw: tuple[int, int], imgsz: int | tuple[int, int], stride: int = 32
+) -> tuple[int, int]:
+    """(width, height) `letterbox` resizes a frame of `frame_hw` to before padding it.
+
+    A frame already of this size is only padded: a caller that must resample the frame anyway
+    (undistortion) can do it straight to this size and spare the letterbox its resize.
+    """
+    return _fit(frame_hw, imgsz, stride)[2]
+
+
+def _fit(
+    frame_hw: tuple[int, int], imgsz: int | tuple[int, int], stride: int
+) -> tuple[tuple[int, int], float, tuple[int, int]]:
+    """((H, W) of the input, gain, (width, height) of the resized frame inside it)."""
+    fh, fw = frame_hw
+    ih, iw = letterbox_shape((fh, fw), imgsz, stride) if isinstance(imgsz, int) else map(int, imgsz)
+    gain = min(ih / fh, iw / fw)
+    return (ih, iw), gain, (min(iw, max(1, round(fw * gain))), min(ih, max(1, round(fh * gain))))
+
+
 def _as_bgr(frame: np.ndarray) -> np.ndarray:
     """Accept (H, W) grey, (H, W, 1), (H, W, 3) BGR and (H, W, 4) BGRA uint8 frames."""
     if frame.dtype != np.uint8:
@@ -84,9 +105,7 @@ def letterbox(
     """
     frame = _as_bgr(frame_bgr)
     fh, fw = frame.shape[:2]
-    ih, iw = letterbox_shape((fh, fw), imgsz, stride) if isinstance(imgsz, int) else map(int, imgsz)
-    gain = min(ih / fh, iw / fw)
-    nw, nh = min(iw, max(1, round(fw * gain))), min(ih, max(1, round(fh * gain)))
+    (ih, iw), gain, (nw, nh) = _fit((fh, fw), imgsz, stride)
     left, top = (iw - nw) // 2, (ih - nh) // 2
     if (nw, nh) != (fw, fh):
         frame = cv2.resize(frame, (nw, nh), interpolation=cv2.INTER_LINEAR)

@@ -338,20 +338,24 @@ class EventSink(Sink):
         )
         if episode.worst is None or key > episode.worst:
             episode.worst, episode.worst_s, episode.worst_frame = key, time_s, result.frame.index
-            episode.thumb, episode.thumb_box = self._downscaled(result.frame.image, dets[i])
+            episode.thumb, episode.thumb_box = self._downscaled(
+                result.frame.image, dets[i], result.image_scale
+            )
 
-    def _downscaled(self, image: np.ndarray, box: Detections) -> tuple[np.ndarray, Detections]:
+    def _downscaled(
+        self, image: np.ndarray, box: Detections, image_scale: float = 1.0
+    ) -> tuple[np.ndarray, Detections]:
         """The frame at the thumbnail's width (a copy: the frame is not ours to keep) and the box
-        scaled with it."""
+        scaled with it. image_scale: image pixels per pixel of the box (FrameResult's)."""
         import cv2
 
         h, w = image.shape[:2]
         scale = min(1.0, self.thumb_width / w)
         if scale == 1.0:
-            return image.copy(), box
+            return image.copy(), box.with_fields(xyxy=box.xyxy * image_scale)
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
         small = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-        return small, box.with_fields(xyxy=box.xyxy * scale)
+        return small, box.with_fields(xyxy=box.xyxy * (scale * image_scale))
 
     def _finish(self, episode: Episode) -> None:
         """Write the episode's thumbnail and row, and forget its frame."""

@@ -42,8 +42,10 @@ class FrameResult:
     """What the pipeline hands to sinks for one frame.
 
     stem: the source's unique output name in this run. annotated: the frame with boxes drawn
-    (None when no sink asked for it). frame.image is the frame the detector saw (undistorted).
-    intrinsics: the camera of that frame (sinks writing 3D formats need its principal point).
+    (None when no sink asked for it). frame.image is the frame the detector saw (undistorted);
+    when no sink draws, a distorted frame is undistorted at the network's size, so frame.image
+    may be smaller than the frame the boxes are in (`image_scale`). intrinsics: the camera of
+    the frame the boxes are in (sinks writing 3D formats need its principal point).
     """
 
     source: FrameSource
@@ -52,6 +54,13 @@ class FrameResult:
     detections: Detections
     annotated: np.ndarray | None = None
     intrinsics: Intrinsics | None = None
+
+    @property
+    def image_scale(self) -> float:
+        """frame.image pixels per frame pixel (boxes * image_scale index frame.image): 1, or
+        below 1 when the frame was undistorted straight to the network's size."""
+        size = None if self.intrinsics is None else self.intrinsics.image_size
+        return 1.0 if size is None else self.frame.image.shape[1] / size[0]
 
 
 class Sink:
