@@ -136,7 +136,8 @@ def test_csv_rows_are_flushed_per_frame(tmp_path: Path) -> None:
 
 def test_csv_extra_columns_append(tmp_path: Path) -> None:
     path = tmp_path / "detections.csv"
-    track = Column("track_id", lambda r, i: str(int(r.detections.data["track_id"][i])))
+    # a column gives the fields of all boxes of the frame at once
+    track = Column("track_id", lambda r: [str(v) for v in r.detections.data["track_id"].tolist()])
     with CsvSink(path, columns=(*CSV_COLUMNS, track)) as sink:
         sink.write(result(sequence(), 0, detections().with_data(track_id=np.array([7, 9]))))
     lines = path.read_text().splitlines()
