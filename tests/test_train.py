@@ -253,3 +253,25 @@ def test_init_copies_matching_tensors(tmp_path: Path) -> None:
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(MonodistError, match=r"junk\.pt: cannot read"):
         train(small_config(tmp_path / "run2", init=tmp_path / "junk.pt"), progress=False)
+
+
+def test_fine_tune_keeps_biases_and_ema_near_the_init() -> None:
+    """From scratch the biases warm down from warmup_bias_lr and the EMA ramp starts at 0; a
+    fine-tune (init) ramps its biases up from 0 and starts the EMA warm, so the first steps
+    neither jolt the objectness priors nor replace the init's averaged weights."""
+    model = build_model(ModelConfig("cbam-yolov7-tiny", 5))
+    scratch = TrainConfig(data=Path("unused"), lr0=0.001, warmup_bias_lr=0.1)
+    tune = replace(scratch, init=Path("default"))
+    for config, first_bias_lr in ((scratch, 0.1), (tune, 0.0)):
+        optimizer = trainer.make_optimizer(model, config)
+        trainer.set_learning_rate(optimizer, config, epoch=0, step=0, warmup_steps=10)
+        assert optimizer.param_groups[2]["lr"] == pytest.approx(first_bias_lr)
+        assert optimizer.param_groups[1]["lr"] == 0.0
+    ema = trainer.ModelEMA(model)
+    ema.updates = trainer.FINE_TUNE_EMA_UPDATES
+    before = ema.ema.state_dict()["backbone.stem.0.conv.weight"].clone()
+    changed = {k: torch.zeros_like(v) for k, v in model.state_dict().items()}
+    model.load_state_dict(changed)
+    ema.update(model)  # one step of weights far off: the warm EMA moves by 1 - 0.995
+    after = ema.ema.state_dict()["backbone.stem.0.conv.weight"]
+    assert torch.allclose(after, before * 0.995, atol=1e-3 * before.abs().max())

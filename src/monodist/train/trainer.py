@@ -103,6 +103,9 @@ class TrainConfig:
     iou_thres: float = 0.6
 
 
+# The EMA's update count a fine-tune (--init) starts at: decay 0.995, a memory of ~200 steps.
+FINE_TUNE_EMA_UPDATES = 10_600
+
 # Settings a resumed run may change; everything else comes from the checkpoint.
 RESUME_OVERRIDES = ("data", "out", "epochs", "device", "workers", "resume", "val_data")
 
@@ -175,6 +178,12 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     compute_loss = YoloLoss(model.anchors, model.strides, len(names), config.imgsz, loss_config)
     optimizer = make_optimizer(model, config)
     ema = ModelEMA(model)
+    if config.init is not None:
+        # Fine-tuning: the init weights are already the EMA of a long run. A ramp restarted at 0
+        # makes the EMA follow the first noisy steps and throw that average away (each restart
+        # from the shipped model lost a fifth of its validation AP in the first epoch); started
+        # warm, the EMA moves from the init towards what the new steps bring.
+        ema.updates = FINE_TUNE_EMA_UPDATES
     amp_dtype = autocast_dtype(device) if config.amp else None
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
     precision = str(amp_dtype).removeprefix("torch.") + " autocast" if amp_dtype else "float32"
@@ -488,12 +497,15 @@ def set_learning_rate(
     optimizer: torch.optim.Optimizer, config: TrainConfig, epoch: int, step: int, warmup_steps: int
 ) -> float:
     """Cosine decay per epoch from lr0 to lr0 * lrf; during warm-up the biases come down from
-    warmup_bias_lr while the other groups (and momentum) ramp up linearly. Returns group 1's lr."""
+    warmup_bias_lr (from scratch; a fine-tune's ramp up from 0) while the other groups (and
+    momentum) ramp up linearly. Returns group 1's lr."""
     cosine = (1 - math.cos(epoch * math.pi / config.epochs)) / 2 * (config.lrf - 1) + 1
     target = config.lr0 * cosine
     for j, group in enumerate(optimizer.param_groups):
         if step < warmup_steps:
-            start = config.warmup_bias_lr if j == 2 else 0.0
+            # biases come down from warmup_bias_lr when training from scratch; a fine-tune's
+            # biases (the objectness priors among them) ramp up from 0 with the rest
+            start = config.warmup_bias_lr if j == 2 and config.init is None else 0.0
             group["lr"] = float(np.interp(step, [0, warmup_steps], [start, target]))
             group["momentum"] = float(
                 np.interp(step, [0, warmup_steps], [config.warmup_momentum, config.momentum])
