@@ -2,8 +2,8 @@
 
 Quantises an fp32 model in several layouts, all calibrated on the same training-pool frames:
 8-bit weights with min-max ranges (the first layout), and 7-bit weights (`reduce_range`: no
-16-bit saturation on CPUs without VNNI) with min-max, percentile and entropy ranges (entropy is
-shipped). Prints for fp32 and each layout: vehicle AP50 / AP70 on the by-drive validation
+16-bit saturation on CPUs without VNNI) with min-max, percentile and entropy ranges, and entropy
+with bias correction (shipped). Prints for fp32 and each layout: vehicle AP50 / AP70 on the by-drive validation
 object frames and on the validation tracking sequence (`monodist.evaluate`), the objectness
 correlation with fp32 on a validation frame, and the bare model time at 640x224 (KITTI) and
 640x384 (16:9), 2 threads, median of interleaved runs, with the CPU and its flags and what
@@ -29,12 +29,14 @@ from monodist.preprocess import letterbox
 from monodist.runtime import import_onnxruntime
 from monodist.train.export import _calibration_images, _median_ms, quantize_int8
 
-# name: (reduce_range, calibration)
+# name: (reduce_range, calibration, bias_correction); every layout keeps the stem, CBAM, head
+# convs and decoding in float (quantize_int8)
 LAYOUTS = {
-    "8-bit/minmax": (False, "minmax"),
-    "7-bit/minmax": (True, "minmax"),
-    "7-bit/percentile": (True, "percentile"),
-    "7-bit/entropy": (True, "entropy"),
+    "8-bit/minmax": (False, "minmax", False),
+    "7-bit/minmax": (True, "minmax", False),
+    "7-bit/percentile": (True, "percentile", False),
+    "7-bit/entropy": (True, "entropy", False),
+    "7-bit/entropy/bias-corrected": (True, "entropy", True),
 }
 
 
@@ -68,11 +70,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         paths = {"fp32": args.model}
         for name in args.layout or LAYOUTS:
-            reduce, calibration = LAYOUTS[name]
+            reduce, calibration, correct = LAYOUTS[name]
             out = Path(tmp) / f"{name.replace('/', '-')}.onnx"
             quantize_int8(
-                args.model, out, calib, timing_runs=1, reduce_range=reduce, calibration=calibration
-            )
+                args.model, out, calib, timing_runs=1, reduce_range=reduce,
+                calibration=calibration, bias_correction=correct,
+            )  # fmt: skip
             paths[f"int8 {name}"] = out
         ms224 = bare_ms(list(paths.values()), (224, 640), args.threads)
         ms384 = bare_ms(list(paths.values()), (384, 640), args.threads)

@@ -194,3 +194,43 @@ def test_bad_checkpoints_raise_monodist_error(tmp_path: Path) -> None:
     with pytest.raises(MonodistError, match="calibration images"):
         export_from_checkpoint(other, None, out, int8=True)
     assert not out.exists()  # every failure above happened before anything was written
+
+
+def test_bias_correction_assumes_onnxruntimes_weights_and_removes_the_mean_shift(
+    exported: ExportReport, tmp_path: Path
+) -> None:
+    from onnx import numpy_helper
+
+    from monodist.train.bias_correction import quantised_weights
+
+    plain = quantize_int8(
+        exported.path, tmp_path / "plain.onnx", KITTI_IMAGES, timing_runs=1, bias_correction=False
+    )
+    corrected = quantize_int8(exported.path, tmp_path / "bc.onnx", KITTI_IMAGES, timing_runs=1)
+
+    # the weights onnxruntime stores are the ones the correction assumed (7-bit, per channel)
+    def tensors(path: Path) -> dict[str, np.ndarray]:
+        return {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
+
+    stored, fp32 = tensors(plain.path), tensors(exported.path)
+    name = "model.backbone.stage2.chain.0.conv.weight"
+    scale = stored[f"{name}_scale"].reshape(-1, 1, 1, 1)
+    assert np.abs(stored[f"{name}_quantized"]).max() <= 64
+    np.testing.assert_allclose(
+        stored[f"{name}_quantized"] * scale, quantised_weights(fp32[name], True), atol=1e-6
+    )
+    # the stem convs stay float
+    assert "model.backbone.stem.0.conv.weight_quantized" not in stored
+
+    # the corrected copy's mean error on the network's last features is smaller
+    import cv2
+
+    from monodist.preprocess import letterbox
+
+    x, _ = letterbox(cv2.imread(str(KITTI_IMAGES[1])), 640)
+    (ref,) = _session(exported.path).run(["output"], {"images": x})
+    bias = {}
+    for report in (plain, corrected):
+        (out,) = _session(report.path).run(["output"], {"images": x})
+        bias[report.path.stem] = np.abs((out - ref)[0, :, 4:].mean(axis=0)).mean()
+    assert bias["bc"] < bias["plain"], bias

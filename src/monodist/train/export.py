@@ -40,6 +40,7 @@ from torch import Tensor, nn
 from monodist.errors import MonodistError
 from monodist.metadata import ModelMetadata
 from monodist.runtime import import_onnxruntime
+from monodist.train.bias_correction import correct_biases
 from monodist.train.checkpoint import arch_of, read_checkpoint
 from monodist.train.model import (
     ARCHS,
@@ -288,6 +289,7 @@ def quantize_int8(
     timing_runs: int = 7,
     reduce_range: bool = True,
     calibration: str = "entropy",
+    bias_correction: bool = True,
 ) -> Int8Report:
     """Static QDQ int8 copy of an exported model, calibrated on letterboxed images.
 
@@ -304,9 +306,13 @@ def quantize_int8(
     methods see one image at a time, so calibration images may differ in shape.
     Kept float: the box decoding tail and the three 1x1 head convs (uint8
     box coordinates would be ~5 px coarse at 1248 px, and those convs are a tiny share of the
-    work), and the CBAM modules (nodes under `/cbam/`): onnxruntime has no uint8 kernels for
+    work), the CBAM modules (nodes under `/cbam/`): onnxruntime has no uint8 kernels for
     their reductions, so quantising them only adds Q/DQ pairs (measured 5 % slower on
-    cbam-yolov7-tiny, and twice the fp32 time when CBAM also sat at stride 2). Metadata is
+    cbam-yolov7-tiny, and twice the fp32 time when CBAM also sat at stride 2), and the two
+    stem convs (`/backbone/stem/`): the largest single loss of signal-to-quantisation-noise
+    (32 -> 26 dB after them on the shipped detector, the output reaches ~10 dB), for ~8 % of
+    the work. `bias_correction` folds each quantised conv's mean weight-rounding shift into its
+    float bias first (`monodist.train.bias_correction`). Metadata is
     copied from the fp32 model. Both models are timed (median of `timing_runs` after a warm-up,
     interleaved) on the first calibration image.
     """
@@ -355,7 +361,12 @@ def quantize_int8(
         # its symbolic shape inference gives up on the dynamic grid ops, ONNX's own suffices
         quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
         graph = onnx.load(str(pre))
-        keep_float = _float_tail(graph) + [n.name for n in graph.graph.node if "/cbam/" in n.name]
+        keep_float = _float_tail(graph) + [
+            n.name for n in graph.graph.node if "/cbam/" in n.name or "/backbone/stem/" in n.name
+        ]
+        if bias_correction:
+            correct_biases(graph, inputs, reduce_range=reduce_range, skip=keep_float)
+            onnx.save(graph, str(pre))
         # onnxruntime's histogram calibrators print their bin counts: keep stdout for our lines
         with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
             warnings.simplefilter("ignore")
