@@ -3,11 +3,11 @@
 Quantises an fp32 model in several layouts, all calibrated on the same training-pool frames:
 8-bit weights with min-max ranges (the first layout), and 7-bit weights (`reduce_range`: no
 16-bit saturation on CPUs without VNNI) with min-max, percentile and entropy ranges, and entropy
-with bias correction (shipped). Prints for fp32 and each layout: vehicle AP50 / AP70 on the by-drive validation
-object frames and on the validation tracking sequence (`monodist.evaluate`), the objectness
-correlation with fp32 on a validation frame, and the bare model time at 640x224 (KITTI) and
-640x384 (16:9), 2 threads, median of interleaved runs, with the CPU and its flags and what
-`--precision auto` picks on it.
+with bias correction (shipped). Prints for fp32 and each layout: vehicle AP50 / AP70 on the
+by-drive validation object frames and on the validation tracking sequence
+(`monodist.evaluate`), the objectness correlation with fp32 on a validation frame, and the bare
+model time at 640x224 (KITTI) and 640x384 (16:9), 2 threads, median of interleaved runs, with
+the CPU and its flags and what `--precision auto` picks on it.
 
 Usage: python benchmarks/int8_layouts.py --model models/default.onnx
            --calib-images /work/cache/calib200 --val /work/cache/detector/val/object

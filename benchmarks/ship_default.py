@@ -1,9 +1,10 @@
 """Ship a trained detector as the default: ONNX, its int8 copy and a fine-tunable checkpoint.
 
 Writes into models/ (replacing what is there): `default.onnx` (fp32, verified against
-PyTorch), `default-int8.onnx` (static int8, 7-bit weights, entropy ranges from CALIB: training-pool
-frames, never validation frames) and `default.pt` (the EMA weights in fp16 with the model and
-training config, no optimizer state: what `monodist train --init default` starts from).
+PyTorch), `default-int8.onnx` (static int8, 7-bit weights, entropy ranges from CALIB:
+training-pool frames, never validation frames; bias-corrected) and `default.pt` (the EMA
+weights in fp16 with the model and training config, no optimizer state: what `monodist train
+--init default` starts from).
 Then scores both ONNX files on each --val folder (by-drive validation frames) and writes the
 int8 model's loss to fp32, (AP50, AP70), the worst over the folders, into its metadata
 (`int8_loss`): `--precision auto` picks int8 only where that loss is within tolerance.
@@ -11,6 +12,8 @@ int8 model's loss to fp32, (AP50, AP70), the worst over the folders, into its me
 Usage: python benchmarks/ship_default.py --weights /work/runs/default/best.pt
            --calib-images /work/cache/calib200 --val /work/cache/detector/val/object
            [--val /work/cache/detector/val/tracking] [--models models]
+       python benchmarks/ship_default.py --int8-only --calib-images ... --val ...
+           (re-quantise the shipped default.onnx, e.g. after a change of the quantiser)
 """
 
 from __future__ import annotations
@@ -24,7 +27,12 @@ import torch
 from monodist.detector import OnnxDetector
 from monodist.evaluate import EvalConfig, evaluate
 from monodist.train.checkpoint import read_checkpoint, save_checkpoint
-from monodist.train.export import _write_metadata, export_from_checkpoint
+from monodist.train.export import (
+    _calibration_images,
+    _write_metadata,
+    export_from_checkpoint,
+    quantize_int8,
+)
 
 TRAINING_DATA = (
     "12 labelled KITTI object frames (11 raw drives) + 1,351 frames pseudo-labelled by a "
@@ -52,25 +60,35 @@ def int8_loss(fp32: Path, int8: Path, folders: list[Path]) -> tuple[float, float
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--weights", type=Path, required=True)
+    weights = parser.add_mutually_exclusive_group(required=True)
+    weights.add_argument("--weights", type=Path, help="checkpoint to ship")
+    weights.add_argument(
+        "--int8-only", action="store_true", help="re-quantise the shipped default.onnx only"
+    )
     parser.add_argument("--calib-images", type=Path, required=True)
     parser.add_argument("--val", type=Path, action="append", required=True)
     parser.add_argument("--models", type=Path, default=Path("models"))
     args = parser.parse_args()
-    report = export_from_checkpoint(
-        args.weights, None, args.models / "default.onnx", int8=True,
-        calib_images=args.calib_images, training_data=TRAINING_DATA,
-    )  # fmt: skip
-    worst = max(p.max_rel_diff for p in report.parity)
-    print(f"{report.path}: {report.file_bytes:,} bytes, max relative difference to PyTorch "
-          f"{worst:.1e}")  # fmt: skip
-    if report.int8 is not None:
+    fp32, int8 = args.models / "default.onnx", args.models / "default-int8.onnx"
+    if args.int8_only:
+        q = quantize_int8(fp32, int8, _calibration_images(args.calib_images))
+    else:
+        report = export_from_checkpoint(
+            args.weights, None, fp32, int8=True,
+            calib_images=args.calib_images, training_data=TRAINING_DATA,
+        )  # fmt: skip
+        worst = max(p.max_rel_diff for p in report.parity)
+        print(f"{report.path}: {report.file_bytes:,} bytes, max relative difference to PyTorch "
+              f"{worst:.1e}")  # fmt: skip
+        assert report.int8 is not None
         q = report.int8
-        print(f"{q.path}: {q.int8_ms:.1f} ms vs {q.fp32_ms:.1f} ms fp32 at {q.timing_hw}, "
-              f"{q.num_calib_images} calibration images")  # fmt: skip
-        loss = int8_loss(report.path, q.path, args.val)
-        _write_metadata(q.path, replace(OnnxDetector(q.path).metadata, int8_loss=loss).to_props())
-        print(f"{q.path}: int8 loses {loss[0]:.3f} AP50 / {loss[1]:.3f} AP70 to fp32 (metadata)")
+    print(f"{q.path}: {q.int8_ms:.1f} ms vs {q.fp32_ms:.1f} ms fp32 at {q.timing_hw}, "
+          f"{q.num_calib_images} calibration images")  # fmt: skip
+    loss = int8_loss(fp32, int8, args.val)
+    _write_metadata(int8, replace(OnnxDetector(int8).metadata, int8_loss=loss).to_props())
+    print(f"{int8}: int8 loses {loss[0]:.3f} AP50 / {loss[1]:.3f} AP70 to fp32 (metadata)")
+    if args.int8_only:
+        return
     ckpt = read_checkpoint(args.weights)
     slim = {k: v for k, v in ckpt.items() if k != "train_state"}
     slim["state_dict"] = {
