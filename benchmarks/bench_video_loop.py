@@ -1,0 +1,98 @@
+"""What the detect loop keeps of the model's speed on a video: bare model loop against the path.
+
+Alternating rounds over the first N frames of a video, frames per second of:
+
+  bare      `OnnxDetector.infer` on the video's first frame, letterboxed once (the model alone)
+  path      `monodist.pipeline.run` with no sinks and tracking off: decode (reader thread),
+            undistortion straight to the network's size, letterbox, model, NMS, distance
+  whole     the same with the whole frame undistorted first (what a drawing sink needs)
+  path+csv  path with tracking on and the CSV sink (what `detect --no-frames` does)
+
+Ratios are medians over rounds of (variant / bare) within a round, so a change of machine load
+hits both sides alike. Prints the CPU and its flags.
+
+Usage: python benchmarks/bench_video_loop.py examples/video/udacity_highway_1280x720.mp4
+           --calib examples/video/udacity_highway_1280x720.intrinsics.json [--frames 38]
+           [--rounds 8] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from monodist.camera import CalibrationSource
+from monodist.cpu import cpu_features
+from monodist.detections import Detections
+from monodist.detector import OnnxDetector, default_model_path
+from monodist.distance import get_method
+from monodist.io.sinks import CsvSink
+from monodist.io.sources import open_source
+from monodist.pipeline import run
+from monodist.preprocess import letterbox
+from monodist.track.stage import TrackingOptions
+
+
+class WholeFrame:
+    """The detector without `fitted_size`: the pipeline undistorts the whole frame first."""
+
+    def __init__(self, detector: OnnxDetector) -> None:
+        self.detector = detector
+
+    def __call__(self, frame: np.ndarray) -> Detections:
+        return self.detector(frame)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("video", type=Path)
+    parser.add_argument("--calib", type=Path, required=True)
+    parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--frames", type=int, default=38)
+    parser.add_argument("--rounds", type=int, default=8)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    model = args.model or default_model_path("fp32")
+    detector = OnnxDetector(model, threads=args.threads)
+    calibration = CalibrationSource.from_options(args.calib)
+    distance = get_method("fused")
+    first = next(iter(open_source(args.video, max_frames=1))).image
+    tensor, _ = letterbox(first, detector.letterbox_hw or detector.imgsz, detector.stride)
+    detector.infer(tensor)  # warm-up
+
+    def path(det: object, csv: bool) -> float:
+        with tempfile.TemporaryDirectory() as tmp:
+            sinks = [CsvSink(Path(tmp) / "detections.csv")] if csv else []
+            source = open_source(args.video, max_frames=args.frames)
+            start = time.perf_counter()
+            summary = run(
+                [source], det, calibration, distance, sinks, progress=False,
+                tracking=TrackingOptions() if csv else None,
+            )  # fmt: skip
+            return summary.frames / (time.perf_counter() - start)
+
+    fps: dict[str, list[float]] = {"bare": [], "path": [], "whole": [], "path+csv": []}
+    for _ in range(args.rounds):
+        start = time.perf_counter()
+        for _ in range(args.frames):
+            detector.infer(tensor)
+        fps["bare"].append(args.frames / (time.perf_counter() - start))
+        fps["path"].append(path(detector, csv=False))
+        fps["whole"].append(path(WholeFrame(detector), csv=False))
+        fps["path+csv"].append(path(detector, csv=True))
+    h, w = tensor.shape[2:]
+    print(f"CPU: {cpu_features().describe()}; {model.name}, input {h}x{w}")
+    print("| variant | frames/s (median) | / bare (median of paired rounds) |")
+    print("|---|---:|---:|")
+    for name, values in fps.items():
+        ratio = statistics.median(v / b for v, b in zip(values, fps["bare"], strict=True))
+        print(f"| {name} | {statistics.median(values):.2f} | {ratio:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
