@@ -11,7 +11,7 @@ import pytest
 
 from monodist.annotate import UNKNOWN_COLOR, BoxAnnotator, box_label, distance_color
 from monodist.detections import Detections
-from monodist.errors import MonodistError
+from monodist.errors import MonodistError, OutputError
 from monodist.io.sinks import (
     CSV_COLUMNS,
     CSV_HEADER,
@@ -23,6 +23,7 @@ from monodist.io.sinks import (
     import_av,
 )
 from monodist.io.sources import Frame, ImageSequenceSource, ImageSource
+from monodist.io.writer import BackgroundWriter
 
 HEADER = (
     "source,frame,time_s,class,score,x1,y1,x2,y2,distance_m,depth_m,lateral_m,method,truncated,"
@@ -172,6 +173,41 @@ def test_frame_sink_names_files_by_frame_number(tmp_path: Path) -> None:
     files = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*.jpg"))
     assert files == ["frames/a/000000.jpg", "frames/a/000012.jpg", "frames/a_2/000003.jpg"]
     assert sink.outputs() == [tmp_path / "frames"]
+
+
+def test_frame_sink_write_error_in_the_background_stops_the_run(tmp_path: Path) -> None:
+    """Frames are written by a thread: a frame that cannot be written raises OutputError at
+    the next frame (or at the end of the source), and the frames before it are on disk."""
+    source = sequence("a")
+    (tmp_path / "frames" / "a" / "000001.jpg").mkdir(parents=True)  # a folder in the way
+    sink = FrameSink(tmp_path / "frames")
+    with pytest.raises(OutputError, match=r"000001\.jpg: cannot write annotated frame"), sink:
+        sink.begin_source(source, "a")
+        sink.write(result(source, 0, detections()))
+        sink.write(result(source, 1, detections()))
+        sink.end_source()
+    assert (tmp_path / "frames" / "a" / "000000.jpg").is_file()
+
+
+def test_background_writer_keeps_order_and_hands_errors_over() -> None:
+    done: list[int] = []
+    writer = BackgroundWriter(depth=2)
+    for i in range(20):
+        writer.submit(lambda i=i: done.append(i))
+    writer.drain()
+    assert done == list(range(20))
+
+    def fail() -> None:
+        raise OutputError("disk full")
+
+    writer.submit(fail)
+    writer.submit(lambda: done.append(20))  # jobs after the failing one still run
+    with pytest.raises(OutputError, match="disk full"):
+        writer.drain()
+    writer.drain()  # the error is raised once
+    writer.close()
+    writer.close()  # idempotent
+    assert done[-1] == 20
 
 
 # ---------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ import io
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
+from functools import partial
 from math import inf, isfinite
 from pathlib import Path
 from types import TracebackType
@@ -29,6 +30,7 @@ import numpy as np
 
 from monodist.detections import Detections
 from monodist.errors import MonodistError, OutputError, writing
+from monodist.io.writer import BackgroundWriter
 from monodist.names import printable
 from monodist.track.warning import LEVELS
 
@@ -270,7 +272,12 @@ class CsvSink(Sink):
 
 
 class FrameSink(Sink):
-    """DIR/frames/<stem>/<frame:06d>.jpg: each annotated frame as a JPEG (`frame` = Frame.index)."""
+    """DIR/frames/<stem>/<frame:06d>.jpg: each annotated frame as a JPEG (`frame` = Frame.index).
+
+    Frames are encoded and written by a background thread (`monodist.io.writer`), so the
+    encoding overlaps the next frame's work; a write error stops the run at the next frame, and
+    the end of each source waits until its frames are on disk.
+    """
 
     needs_annotated = True
 
@@ -281,14 +288,13 @@ class FrameSink(Sink):
         self._dir: Path | None = None  # the current source's folder, made at its first frame
         self._stem = ""
         self._dirs: list[Path] = []
+        self._writer = BackgroundWriter("monodist-frames")
 
     def begin_source(self, source: FrameSource, stem: str) -> None:
         self._stem = stem
         self._dir = None
 
     def write(self, result: FrameResult) -> None:
-        import cv2
-
         if result.annotated is None:
             raise ValueError("FrameSink needs annotated frames")
         if self._dir is None:
@@ -298,19 +304,32 @@ class FrameSink(Sink):
             self._dir = folder
             self._dirs.append(folder)
         path = self._dir / f"{result.frame.index:06d}.jpg"
-        # Encoded here and written by Python: cv2.imwrite cannot take every path the OS can.
-        ok, data = cv2.imencode(".jpg", result.annotated, [cv2.IMWRITE_JPEG_QUALITY, self.quality])
-        if not ok:
-            raise MonodistError("cannot encode annotated frame", path=path)
-        try:
-            path.write_bytes(data.tobytes())
-        except OSError as e:
-            reason = e.strerror or e
-            raise OutputError(f"cannot write annotated frame: {reason}", path=path) from None
+        # the annotated frame is a fresh copy per frame: the thread may keep it
+        self._writer.submit(partial(_write_jpeg, path, result.annotated, self.quality))
         self.written += 1
+
+    def end_source(self) -> None:
+        self._writer.drain()
+
+    def close(self) -> None:
+        self._writer.close()
 
     def outputs(self) -> list[Path]:
         return [self.root] if self._dirs else []
+
+
+def _write_jpeg(path: Path, image: np.ndarray, quality: int) -> None:
+    import cv2
+
+    # Encoded here and written by Python: cv2.imwrite cannot take every path the OS can.
+    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise MonodistError("cannot encode annotated frame", path=path)
+    try:
+        path.write_bytes(data.tobytes())
+    except OSError as e:
+        reason = e.strerror or e
+        raise OutputError(f"cannot write annotated frame: {reason}", path=path) from None
 
 
 # ----------------------------------------------------------------------------------------------
