@@ -7,6 +7,9 @@ Alternating rounds over the first N frames of a video, frames per second of:
             undistortion straight to the network's size, letterbox, model, NMS, distance
   whole     the same with the whole frame undistorted first (what a drawing sink needs)
   path+csv  path with tracking on and the CSV sink (what `detect --no-frames` does)
+  +frames   path+csv with annotated JPEG frames written by their background thread (what
+            `detect` does by default)
+  +frames sync  the same, each frame encoded and written in the loop's thread (as before)
 
 Ratios are medians over rounds of (variant / bare) within a round, so a change of machine load
 hits both sides alike. Prints the CPU and its flags.
@@ -31,11 +34,19 @@ from monodist.cpu import cpu_features
 from monodist.detections import Detections
 from monodist.detector import OnnxDetector, default_model_path
 from monodist.distance import get_method
-from monodist.io.sinks import CsvSink
+from monodist.io.sinks import CsvSink, FrameResult, FrameSink
 from monodist.io.sources import open_source
 from monodist.pipeline import run
 from monodist.preprocess import letterbox
 from monodist.track.stage import TrackingOptions
+
+
+class SyncFrameSink(FrameSink):
+    """FrameSink encoding and writing each frame in the loop's thread, for comparison."""
+
+    def write(self, result: FrameResult) -> None:
+        super().write(result)
+        self._writer.drain()
 
 
 class WholeFrame:
@@ -65,9 +76,10 @@ def main() -> None:
     tensor, _ = letterbox(first, detector.letterbox_hw or detector.imgsz, detector.stride)
     detector.infer(tensor)  # warm-up
 
-    def path(det: object, csv: bool) -> float:
+    def path(det: object, csv: bool, frames: type[FrameSink] | None = None) -> float:
         with tempfile.TemporaryDirectory() as tmp:
             sinks = [CsvSink(Path(tmp) / "detections.csv")] if csv else []
+            sinks += [frames(Path(tmp) / "frames")] if frames else []
             source = open_source(args.video, max_frames=args.frames)
             start = time.perf_counter()
             summary = run(
@@ -76,7 +88,9 @@ def main() -> None:
             )  # fmt: skip
             return summary.frames / (time.perf_counter() - start)
 
-    fps: dict[str, list[float]] = {"bare": [], "path": [], "whole": [], "path+csv": []}
+    fps: dict[str, list[float]] = {
+        "bare": [], "path": [], "whole": [], "path+csv": [], "+frames": [], "+frames sync": []
+    }  # fmt: skip
     for _ in range(args.rounds):
         start = time.perf_counter()
         for _ in range(args.frames):
@@ -85,6 +99,8 @@ def main() -> None:
         fps["path"].append(path(detector, csv=False))
         fps["whole"].append(path(WholeFrame(detector), csv=False))
         fps["path+csv"].append(path(detector, csv=True))
+        fps["+frames"].append(path(detector, csv=True, frames=FrameSink))
+        fps["+frames sync"].append(path(detector, csv=True, frames=SyncFrameSink))
     h, w = tensor.shape[2:]
     print(f"CPU: {cpu_features().describe()}; {model.name}, input {h}x{w}")
     print("| variant | frames/s (median) | / bare (median of paired rounds) |")
