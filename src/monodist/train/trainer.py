@@ -180,9 +180,10 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     ema = ModelEMA(model)
     if config.init is not None:
         # Fine-tuning: the init weights are already the EMA of a long run. A ramp restarted at 0
-        # makes the EMA follow the first noisy steps and throw that average away (each restart
-        # from the shipped model lost a fifth of its validation AP in the first epoch); started
-        # warm, the EMA moves from the init towards what the new steps bring.
+        # makes the EMA follow the first noisy steps and throw that average away; started warm,
+        # it moves from the init towards what the new steps bring (with the biases' ramp below,
+        # a restart of the shipped model lost 0.016 validation AP50 in its first epoch at lr0
+        # 0.001; without both, 0.086 at lr0 0.002).
         ema.updates = FINE_TUNE_EMA_UPDATES
     amp_dtype = autocast_dtype(device) if config.amp else None
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
