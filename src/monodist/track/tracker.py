@@ -32,7 +32,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from monodist.ap import box_iou
 from monodist.depth.interval import Z90
@@ -219,6 +218,10 @@ class Tracker:
         iou = box_iou(boxes, dets.xyxy[det_idx])  # (T, D)
         same = np.array([self.tracks[k].group for k in track_idx])[:, None] == groups[det_idx]
         iou = np.where(same, iou, 0.0)
+        # imported here: scipy.optimize takes 0.5-0.8 s to import, which runs that never track
+        # (still images, --no-track) should not pay at start-up
+        from scipy.optimize import linear_sum_assignment
+
         rows, cols = linear_sum_assignment(1.0 - iou)
         ok = iou[rows, cols] >= min_iou
         rows, cols = rows[ok], cols[ok]
