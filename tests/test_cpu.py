@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from monodist.cli import app
 from monodist.cpu import CpuFeatures, choose_precision, cpu_features
+from monodist.detector import default_model_path, int8_loss_of
 from monodist.metadata import ModelMetadata
 
 ZEN4 = """processor\t: 0
@@ -84,10 +85,34 @@ def test_detect_reports_the_precision_it_ran(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     assert "model default-int8.onnx, int8 (asked for)" in result.output
     auto = CliRunner().invoke(app, ["detect", *args, "--out", str(tmp_path / "auto")])
-    expected = choose_precision("auto", cpu_features())
+    # what auto decides on this machine, from its CPU and the shipped copy's measured loss
+    expected = choose_precision("auto", cpu_features(), int8_loss_of(default_model_path("int8")))
     assert f"{expected.label()}" in auto.output
     with (tmp_path / "detections.csv").open(newline="") as f:
         assert any(r["class"] == "Car" for r in csv.DictReader(f))
+
+
+@pytest.mark.parametrize(
+    ("cpuinfo", "label", "model"),
+    [(ZEN4, "int8 (VNNI)", "default-int8.onnx"), (SKYLAKE, "fp32 (no VNNI)", "default.onnx")],
+)
+def test_auto_runs_the_shipped_int8_copy_on_vnni_cpus(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, cpuinfo: str, label: str, model: str
+) -> None:
+    """The shipped int8 copy is within tolerance of fp32, so without flags a VNNI CPU runs it
+    and a CPU without VNNI runs fp32; --precision fp32 is one flag away on both."""
+    import monodist.cpu
+
+    monkeypatch.setattr(monodist.cpu, "cpu_features", lambda: CpuFeatures.from_cpuinfo(cpuinfo))
+    image = EXAMPLES / "image_2" / "000008.png"
+    args = [str(image), "--calib", str(EXAMPLES / "calib" / "000008.txt"), "--no-frames"]
+    auto = CliRunner().invoke(app, ["detect", *args, "--out", str(tmp_path / "a")])
+    assert auto.exit_code == 0, auto.output
+    assert f"model {model}, {label}" in auto.output
+    fp32 = CliRunner().invoke(
+        app, ["detect", *args, "--out", str(tmp_path / "b"), "--precision", "fp32"]
+    )
+    assert "model default.onnx, fp32 (asked for)" in fp32.output
 
 
 def test_precision_with_an_explicit_model_is_refused(tmp_path: Path) -> None:
