@@ -8,8 +8,9 @@ from the bias before quantising removes the shift (Nagel et al., "Data-Free Quan
 Through Weight Equalization and Bias Correction", ICCV 2019, the empirical variant). It matters
 most with 7-bit weights (`reduce_range`, kept so CPUs without VNNI do not saturate), whose
 rounding error is twice that of 8-bit ones: on the shipped detector it took the int8 copy's
-AP50 loss on validation from 0.009 to -0.002 (object frames) and 0.023 to 0.011 (sequence 0002).
-The weights themselves are untouched, so onnxruntime quantises them exactly as emulated here.
+loss on the validation drives (worst of object frames and sequence 0002) from 0.018 AP50 /
+0.015 AP70 to 0.005 / 0.006 (models/README.md). The weights themselves are untouched, so
+onnxruntime quantises them exactly as emulated here.
 """
 
 from __future__ import annotations
