@@ -8,7 +8,6 @@ track ids, ...) are NaN / -1 until filled, so a sink can always write every colu
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -113,13 +112,11 @@ class Detections:
     def height(self) -> np.ndarray:
         return self.xyxy[:, 3] - self.xyxy[:, 1]
 
-    # Cached (the instance never changes): the CSV sink asks for box i's end row by row, and a
-    # plain property rebuilt the whole array for every row.
-    @functools.cached_property
+    @property
     def distance_lo_m(self) -> np.ndarray:
         return self._distance_at(self.depth_lo_m)
 
-    @functools.cached_property
+    @property
     def distance_hi_m(self) -> np.ndarray:
         return self._distance_at(self.depth_hi_m)
 
