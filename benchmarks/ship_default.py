@@ -26,10 +26,10 @@ import torch
 
 from monodist.detector import OnnxDetector
 from monodist.evaluate import EvalConfig, evaluate
+from monodist.metadata import write_props
 from monodist.train.checkpoint import read_checkpoint, save_checkpoint
 from monodist.train.export import (
     _calibration_images,
-    _write_metadata,
     export_from_checkpoint,
     quantize_int8,
 )
@@ -85,7 +85,7 @@ def main() -> None:
     print(f"{q.path}: {q.int8_ms:.1f} ms vs {q.fp32_ms:.1f} ms fp32 at {q.timing_hw}, "
           f"{q.num_calib_images} calibration images")  # fmt: skip
     loss = int8_loss(fp32, int8, args.val)
-    _write_metadata(int8, replace(OnnxDetector(int8).metadata, int8_loss=loss).to_props())
+    write_props(int8, replace(OnnxDetector(int8).metadata, int8_loss=loss).to_props())
     print(f"{int8}: int8 loses {loss[0]:.3f} AP50 / {loss[1]:.3f} AP70 to fp32 (metadata)")
     if args.int8_only:
         return

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 FORMAT = "monodist-yolo/1"
 
@@ -47,3 +48,22 @@ class ModelMetadata:
             ap50, ap70 = values["int8_loss"]
             values["int8_loss"] = (float(ap50), float(ap70))
         return cls(**values)
+
+
+def write_props(path: Path, props: dict[str, str]) -> None:
+    """Replace the `metadata_props` of the ONNX file at `path` with `props` (in place; graph
+    and weights unchanged). Needs the `onnx` package (the train extra)."""
+    import onnx
+
+    model = onnx.load(str(path))
+    del model.metadata_props[:]
+    for key, value in props.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save(model, str(path))
+
+
+def read_props(path: Path) -> dict[str, str]:
+    """The `metadata_props` of the ONNX file at `path` (needs `onnx`)."""
+    import onnx
+
+    return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}

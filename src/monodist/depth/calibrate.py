@@ -29,6 +29,7 @@ from monodist.depth.features import CLASSES
 from monodist.depth.interval import MIN_COUNT, IntervalCalibration, fit, person_boxes
 from monodist.detections import Detections
 from monodist.distance import DistanceMethod
+from monodist.metadata import read_props, write_props
 
 
 def calibration_drives(drives: np.ndarray) -> np.ndarray:
@@ -102,12 +103,5 @@ def fit_methods(
 def write_model_intervals(path: Path, tables: Mapping[str, IntervalCalibration]) -> None:
     """Store `tables` as the "intervals" metadata of the regressor ONNX at `path` (in place;
     the graph and weights are unchanged)."""
-    import onnx
-
-    model = onnx.load(str(path))
-    props = {p.key: p.value for p in model.metadata_props}
-    props["intervals"] = json.dumps({name: t.to_json() for name, t in tables.items()})
-    del model.metadata_props[:]
-    for key, value in props.items():
-        model.metadata_props.add(key=key, value=value)
-    onnx.save(model, str(path))
+    intervals = json.dumps({name: t.to_json() for name, t in tables.items()})
+    write_props(path, read_props(path) | {"intervals": intervals})

@@ -38,7 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from monodist.errors import MonodistError
-from monodist.metadata import ModelMetadata
+from monodist.metadata import ModelMetadata, read_props, write_props
 from monodist.runtime import import_onnxruntime
 from monodist.train.bias_correction import correct_biases
 from monodist.train.checkpoint import arch_of, read_checkpoint
@@ -160,7 +160,7 @@ def export_onnx(
     partial = output.with_name(output.name + ".partial")
     try:
         _trace_to_onnx(wrapper, partial, imgsz, opset)
-        _write_metadata(partial, metadata.to_props())
+        write_props(partial, metadata.to_props())
         export_s = time.perf_counter() - start
         start = time.perf_counter()
         try:
@@ -387,8 +387,7 @@ def quantize_int8(
                 }[calibration],
                 extra_options={"CalibStridedMinMax": 1, "CalibPercentile": 99.999},
             )
-    fp32_props = onnx.load(str(fp32_path), load_external_data=False).metadata_props
-    _write_metadata(output, {p.key: p.value for p in fp32_props})
+    write_props(output, read_props(fp32_path))
 
     x = inputs[0]
     fp32_ms, int8_ms = _median_ms([_session(fp32_path, ort), _session(output, ort)], x, timing_runs)
@@ -521,17 +520,6 @@ def _float_tail(model: Any) -> list[str]:
         if node.op_type != "Conv":
             stack.extend(node.input)
     return list(tail)
-
-
-def _write_metadata(path: Path, props: dict[str, str]) -> None:
-    import onnx
-
-    proto = onnx.load(str(path))
-    del proto.metadata_props[:]
-    for key, value in props.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = key, value
-    onnx.save(proto, str(path))
 
 
 def _session(path: Path, ort: Any = None) -> Any:
