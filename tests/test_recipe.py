@@ -195,3 +195,19 @@ def test_init_default_is_the_shipped_fine_tunable_checkpoint() -> None:
     matched, total = load_matching(model, load_state_dict(path))
     assert matched == total
     assert init_path(Path("runs/x.pt")) == Path("runs/x.pt")
+
+
+def test_validation_frames_are_the_pixels_detect_feeds_the_model() -> None:
+    """best.pt is picked by the trainer's validation AP: its frames must be shrunk exactly as
+    `monodist.preprocess.letterbox` shrinks them at inference, or that AP drifts from eval's."""
+    import cv2
+
+    from monodist.preprocess import letterbox
+
+    dataset = KittiDataset(FIXTURE, ["000001"], augment=None)
+    sample = dataset[0]
+    bgr = cv2.imread(str(FIXTURE / "image_2" / "000001.png"))
+    tensor, _ = letterbox(bgr, sample.image.shape[1:], 32)  # same (H, W) rectangle
+    expected = np.rint(tensor[0] * 255).astype(np.uint8)
+    difference = np.abs(sample.image.numpy().astype(int) - expected.astype(int))
+    assert difference.max() <= 1  # the same resize; letterbox's pad may round differently

@@ -230,7 +230,13 @@ class KittiDataset(Dataset[Sample]):
         largest = self.letterbox_placement(index).sx * zoom
         if largest < 1:
             size = (round(frame.size[0] * largest), round(frame.size[1] * largest))
-            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+            # Validation frames are shrunk as `monodist.preprocess.letterbox` shrinks them at
+            # inference (bilinear), so the AP that picks best.pt is the AP `monodist eval`
+            # reports: area averaging here put it 0.01-0.03 above eval's on some checkpoints.
+            # Training frames are shrunk once with area averaging (they are placed bilinearly
+            # again at a random scale).
+            interpolation = cv2.INTER_AREA if self.augment else cv2.INTER_LINEAR
+            image = cv2.resize(image, size, interpolation=interpolation)
         self._cache[index] = image
         return image
 
