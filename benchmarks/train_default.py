@@ -8,7 +8,7 @@ its frames at (640x224 for KITTI, 640x384 for 16:9, ...). A session that stops m
 with `--resume`.
 
 Usage: python benchmarks/train_default.py --data /work/cache/detector --out /work/runs/default
-           [--init models/default.pt] [--epochs 10] [--lr0 0.01] [--resume]
+           [--init models/default.pt] [--epochs 10] [--lr0 0.01] [--no-mosaic] [--resume]
 """
 
 from __future__ import annotations
@@ -31,6 +31,10 @@ def main() -> None:
     parser.add_argument("--warmup-epochs", type=float, default=1.0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument(
+        "--no-mosaic", action="store_true",
+        help="whole frames only: a closing stage at the validation's frame layout",
+    )  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     config = TrainConfig(
@@ -44,7 +48,7 @@ def main() -> None:
         imgsz=640,
         init=args.init,
         resume=args.resume,
-        mosaic=True,
+        mosaic=not args.no_mosaic,
         workers=1,
         lr0=args.lr0,
         warmup_epochs=args.warmup_epochs,
