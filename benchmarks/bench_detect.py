@@ -1,6 +1,6 @@
 """Frames per second of the detector alone and of the whole detect path, in the same run.
 
-For each model (fp32, int8) and input shape (the 640x224 rectangle a KITTI frame letterboxes to,
+For each model (fp32, int8) and input shape (the 736x224 rectangle a KITTI frame letterboxes to,
 and the 640x640 square), on one real KITTI frame repeated:
 
   model              `OnnxDetector.infer` on a tensor letterboxed once (onnxruntime alone)

@@ -57,7 +57,7 @@ def matched_cars(data: Path, detector: OnnxDetector) -> dict[str, np.ndarray]:
         labelled = Detections(np.array([o.bbox for o in cars]), np.ones(n), [0] * n, ("Car",))
         on_label = fused(labelled, k, wh)
         on_det = fused(dets, k, wh)
-        gain = detector.imgsz / max(image.shape[:2])  # the letterbox scale (long side imgsz)
+        gain = detector.fitted_size(image.shape[:2])[0] / wh[0]  # the letterbox scale
         for i, j in enumerate(match):
             if j >= 0:
                 d = on_det

@@ -6,8 +6,8 @@ Quantises an fp32 model in several layouts, all calibrated on the same training-
 with bias correction (shipped). Prints for fp32 and each layout: vehicle AP50 / AP70 on the
 by-drive validation object frames and on the validation tracking sequence
 (`monodist.evaluate`), the objectness correlation with fp32 on a validation frame, and the bare
-model time at 640x224 (KITTI) and 640x384 (16:9), 2 threads, median of interleaved runs, with
-the CPU and its flags and what `--precision auto` picks on it.
+model time at the inputs of a KITTI frame (736x224) and a 16:9 frame (672x384), 2 threads,
+median of interleaved runs, with the CPU and its flags and what `--precision auto` picks on it.
 
 Usage: python benchmarks/int8_layouts.py --model models/default.onnx
            --calib-images /work/cache/calib200 --val /work/cache/detector/val/object
@@ -25,7 +25,7 @@ import numpy as np
 from monodist.cpu import choose_precision, cpu_features
 from monodist.evaluate import EvalConfig, evaluate
 from monodist.io.sources import read_image
-from monodist.preprocess import letterbox
+from monodist.preprocess import letterbox, letterbox_shape
 from monodist.runtime import import_onnxruntime
 from monodist.train.export import _calibration_images, _median_ms, quantize_int8
 
@@ -77,18 +77,20 @@ def main() -> None:
                 calibration=calibration, bias_correction=correct,
             )  # fmt: skip
             paths[f"int8 {name}"] = out
-        ms224 = bare_ms(list(paths.values()), (224, 640), args.threads)
-        ms384 = bare_ms(list(paths.values()), (384, 640), args.threads)
+        kitti_hw, wide_hw = letterbox_shape((375, 1242), 640), letterbox_shape((720, 1280), 640)
+        ms_kitti = bare_ms(list(paths.values()), kitti_hw, args.threads)
+        ms_wide = bare_ms(list(paths.values()), wide_hw, args.threads)
         ort = import_onnxruntime()
         first = sorted((args.val / "image_2").iterdir())[0]
         x, _ = letterbox(read_image(first), 640)  # objectness on a real validation frame
         ref = ort.InferenceSession(str(args.model), providers=["CPUExecutionProvider"])
         ref_obj = ref.run(None, {"images": x})[0][0, :, 4]
         sets = {"object frames": args.val} | ({"sequence": args.tracking} if args.tracking else {})
+        sizes = " | ".join(f"ms {w}x{h}" for h, w in (kitti_hw, wide_hw))
         print("| model | " + " | ".join(f"{s} vehicle AP50 | AP70" for s in sets) +
-              " | objectness corr | ms 640x224 | ms 640x384 |")  # fmt: skip
+              f" | objectness corr | {sizes} |")  # fmt: skip
         print("|---|" + "---:|" * (2 * len(sets) + 3))
-        for (name, path), t224, t384 in zip(paths.items(), ms224, ms384, strict=True):
+        for (name, path), t_kitti, t_wide in zip(paths.items(), ms_kitti, ms_wide, strict=True):
             cells = []
             for data in sets.values():
                 ap = evaluate(EvalConfig(data=data, model=path, threads=args.threads)).detection
@@ -97,7 +99,7 @@ def main() -> None:
             session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
             obj = session.run(None, {"images": x})[0][0, :, 4]
             corr = float(np.corrcoef(ref_obj, obj)[0, 1])
-            print(f"| {name} | {' | '.join(cells)} | {corr:.3f} | {t224:.1f} | {t384:.1f} |")
+            print(f"| {name} | {' | '.join(cells)} | {corr:.3f} | {t_kitti:.1f} | {t_wide:.1f} |")
 
 
 if __name__ == "__main__":

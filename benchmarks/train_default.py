@@ -4,7 +4,7 @@ Trains cbam-yolov7-tiny on the pseudo-labelled pool that `benchmarks/detector_da
 (OUT/train) and picks the checkpoint by vehicle AP on the by-drive validation frames
 (OUT/val/object): mosaic, HSV, flips, scale/translate jitter and copy-paste of vehicle crops at
 KITTI's real vehicle positions (OUT/paste_positions.txt); each batch at the size `detect` runs
-its frames at (640x224 for KITTI, 640x384 for 16:9, ...). A session that stops mid-run goes on
+its frames at (736x224 for KITTI, 672x384 for 16:9, ...). A session that stops mid-run goes on
 with `--resume`.
 
 Usage: python benchmarks/train_default.py --data /work/cache/detector --out /work/runs/default

@@ -78,21 +78,21 @@ def test_metadata_and_frame_pixels(tmp_path: Path) -> None:
     assert det.providers == ["CPUExecutionProvider"]
     assert det.input_hw is None and det.imgsz == 640 and det.stride == 32
     dets = det(KITTI_FRAME)
-    # The input is 640x224 (not 640x640), so the box is 160x112 input px; gain 640 / 1242.
-    gain = 640 / 1242
+    # The input is 736x224 (not 640x640), so the box is 184x112 input px; gain 736 / 1242.
+    gain = 736 / 1242
     assert len(dets) == 1 and dets.class_names == ["car"]
     np.testing.assert_allclose(dets.score, [0.72], rtol=1e-6)
     x1, y1, x2, y2 = dets.xyxy[0]
     assert abs((x1 + x2) / 2 - 621) < 0.5 and abs((y1 + y2) / 2 - 187.5) < 1.0
-    assert abs((x2 - x1) - 160 / gain) < 0.5 and abs((y2 - y1) - 112 / gain) < 0.5
+    assert abs((x2 - x1) - 184 / gain) < 0.5 and abs((y2 - y1) - 112 / gain) < 0.5
 
 
 def test_boxes_are_clipped_and_padding_boxes_dropped(tmp_path: Path) -> None:
     rows = [
         [0.95, 0.5, 0.3, 0.3, 0.9, 0.9, 0.0],  # runs off the right edge
-        [0.5, 0.02, 0.1, 0.02, 0.9, 0.0, 0.9],  # wholly in the top padding (pad is 15 of 224)
+        [0.5, 0.02, 0.1, 0.02, 0.9, 0.0, 0.9],  # wholly in the top padding (223 of 640 rows)
     ]
-    dets = OnnxDetector(make_model(tmp_path / "m.onnx", rows))(KITTI_FRAME)
+    dets = OnnxDetector(make_model(tmp_path / "m.onnx", rows), imgsz=(640, 640))(KITTI_FRAME)
     assert len(dets) == 1 and dets.xyxy[0, 2] == 1242
 
 

@@ -135,10 +135,10 @@ def test_single_kitti_frame(
     car = rows[0]
     assert (car["source"], car["frame"], car["time_s"]) == (str(KITTI_PNG), "0", "0.000")
     assert (car["score"], car["method"], car["truncated"]) == ("0.9000", "pinhole", "0")
-    # The boxes are the fake rows mapped back through the letterbox (640x224 input).
+    # The boxes are the fake rows mapped back through the letterbox (736x224 input).
     _, box = letterbox(cv2.imread(str(KITTI_PNG)), 640, 32)
-    assert box.input_hw == (224, 640)
-    cx, cy, w, h = (FAKE_ROWS[:2, :4] * [640, 224, 640, 224]).T
+    assert box.input_hw == (224, 736)
+    cx, cy, w, h = (FAKE_ROWS[:2, :4] * [736, 224, 736, 224]).T
     expected = box.to_frame(np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1))
     got = [[float(r[k]) for k in ("x1", "y1", "x2", "y2")] for r in rows]
     np.testing.assert_allclose(got, expected, atol=0.051)
@@ -327,7 +327,7 @@ def test_distorted_frames_undistort_at_network_size_unless_a_sink_draws(
     run([image], Recording(), calib, get_method("pinhole"), [CsvSink(fast / "d.csv")])
     drawing = [*sinks(drawn), CsvSink(drawn / "d.csv")]
     run([image], Recording(), calib, get_method("pinhole"), drawing)
-    assert seen == [(360, 640, 3), (720, 1280, 3)]
+    assert seen == [(378, 672, 3), (720, 1280, 3)]  # 1280x720 shrinks to 672x378
     a, b = read_rows(fast / "d.csv"), read_rows(drawn / "d.csv")
     assert len(a) == len(b) == 2
     for ra, rb in zip(a, b, strict=True):

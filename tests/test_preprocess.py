@@ -11,21 +11,31 @@ from monodist.preprocess import PAD_VALUE, Letterbox, letterbox, letterbox_shape
 @pytest.mark.parametrize(
     ("frame_hw", "expected"),
     [
-        ((375, 1242), (224, 640)),  # KITTI: 193.2 rounded up to 224, not a 640x640 square
-        ((720, 1280), (384, 640)),
-        ((1280, 720), (640, 384)),  # portrait
+        # KITTI: 193.2 rows round up to 224, and the frame widens to fill them: 741.9 -> 736
+        ((375, 1242), (224, 736)),
+        ((720, 1280), (384, 672)),  # 360 -> 384 rows, 682.7 -> 672 columns
+        ((1280, 720), (672, 384)),  # portrait
+        ((480, 640), (480, 640)),  # 4:3 fills its rectangle already
         ((640, 640), (640, 640)),
         ((1, 1), (640, 640)),
-        ((1, 5000), (32, 640)),  # never below one stride
+        ((1, 5000), (32, 768)),  # never below one stride, never widened beyond MAX_FILL
     ],
 )
 def test_letterbox_shape(frame_hw: tuple[int, int], expected: tuple[int, int]) -> None:
     assert letterbox_shape(frame_hw, 640) == expected
 
 
-def test_letterbox_shape_rounds_long_side_up_to_stride() -> None:
-    assert letterbox_shape((375, 1242), 650) == (224, 672)
-    assert letterbox_shape((375, 1242), 320, stride=64) == (128, 320)
+def test_letterbox_shape_rounds_to_the_stride() -> None:
+    assert letterbox_shape((375, 1242), 650) == (224, 736)
+    assert letterbox_shape((375, 1242), 320, stride=64) == (128, 384)
+    assert letterbox_shape((375, 1242), 1248) == (384, 1248)  # 1271.8 fills to 1248 only
+
+
+def test_letterbox_fills_the_rounded_rectangle() -> None:
+    """The frame scaled to the rectangle's short side leaves at most a stride of padding."""
+    for hw in [(375, 1242), (720, 1280), (1080, 1920), (1080, 2560), (370, 1224)]:
+        _, box = letterbox(np.zeros((*hw, 3), np.uint8), 640)
+        assert box.pad_x < 16 and box.pad_y < 16, (hw, box)
 
 
 def test_letterbox_tensor_layout_and_padding() -> None:
@@ -33,16 +43,16 @@ def test_letterbox_tensor_layout_and_padding() -> None:
     frame[..., 0] = 255  # pure blue in BGR
     frame[..., 1] = 51
     tensor, box = letterbox(frame, 640)
-    assert tensor.shape == (1, 3, 224, 640)
+    assert tensor.shape == (1, 3, 224, 736)
     assert tensor.dtype == np.float32 and tensor.flags.c_contiguous
-    assert box.input_hw == (224, 640) and box.frame_hw == (375, 1242)
-    assert box.pad_x == 0 and box.pad_y == 15  # (224 - 193) // 2, centred
-    inside = tensor[0, :, 15 : 15 + 193, :]
+    assert box.input_hw == (224, 736) and box.frame_hw == (375, 1242)
+    assert box.pad_x == 0 and box.pad_y == 1  # 375 * 736 / 1242 = 222 rows, (224 - 222) // 2
+    inside = tensor[0, :, 1 : 1 + 222, :]
     np.testing.assert_allclose(inside[0], 0.0)  # R
     np.testing.assert_allclose(inside[1], 0.2, atol=1e-6)  # G
     np.testing.assert_allclose(inside[2], 1.0)  # B: channels are RGB
     pad = np.float32(PAD_VALUE / 255)
-    assert (tensor[0, :, :15] == pad).all() and (tensor[0, :, 15 + 193 :] == pad).all()
+    assert (tensor[0, :, :1] == pad).all() and (tensor[0, :, 1 + 222 :] == pad).all()
 
 
 def test_letterbox_fixed_shape_pads_to_exactly_that_size() -> None:
@@ -86,7 +96,7 @@ def test_to_frame_inverts_the_mapping(imgsz: int | tuple[int, int]) -> None:
 
 def test_to_frame_maps_the_image_region_to_the_whole_frame() -> None:
     _, box = letterbox(np.zeros((375, 1242, 3), np.uint8), 640)
-    region = np.array([[0, box.pad_y, 640, box.pad_y + 375 * box.scale]])
+    region = np.array([[0, box.pad_y, 1242 * box.scale, box.pad_y + 375 * box.scale]])
     np.testing.assert_allclose(box.to_frame(region), [[0, 0, 1242, 375]], atol=1e-3)
 
 

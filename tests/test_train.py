@@ -50,19 +50,20 @@ def test_split_is_seeded_and_7_to_3() -> None:
 
 
 def test_input_rectangle_follows_kitti_frames() -> None:
-    assert input_shape([(1242, 375), (1224, 370)], 640) == (224, 640)
-    assert input_shape([(1242, 375)], 1248) == (384, 1248)
-    assert input_shape([(640, 640)], 640) == (640, 640)
-    assert input_shape([(1242, 375), (375, 1242)], 640) == (640, 640)
+    assert input_shape((1242, 375), 640) == (224, 736)  # what detect runs a KITTI frame at
+    assert input_shape((1224, 370), 640) == (224, 736)
+    assert input_shape((1242, 375), 1248) == (384, 1248)
+    assert input_shape((640, 640), 640) == (640, 640)
+    assert input_shape((375, 1242), 640) == (736, 224)
     with pytest.raises(MonodistError, match="multiple of the model stride"):
-        input_shape([(1242, 375)], 650)
+        input_shape((1242, 375), 650)
 
 
 def test_dataset_letterboxes_and_keeps_boxes() -> None:
     dataset = KittiDataset(FIXTURE, ["000001", "000008"], imgsz=640)
-    assert dataset.shape == (224, 640)
+    assert dataset.shape == (224, 736)
     sample = dataset[0]
-    assert sample.image.shape == (3, 224, 640) and sample.image.dtype == torch.uint8
+    assert sample.image.shape == (3, 224, 736) and sample.image.dtype == torch.uint8
     assert sample.targets.shape == (3, 5) and sample.ignore.shape == (4, 4)
     # Back in frame pixels, the targets are the label boxes.
     cx, cy, w, h = sample.targets[:, 1:].T.numpy()
@@ -72,7 +73,7 @@ def test_dataset_letterboxes_and_keeps_boxes() -> None:
     assert sample.targets[:, 0].tolist() == [2, 0, 4]
 
     batch = next(iter(DataLoader(dataset, batch_size=2, collate_fn=collate)))
-    assert batch.images.shape == (2, 3, 224, 640)
+    assert batch.images.shape == (2, 3, 224, 736)
     assert batch.targets.shape == (3 + 6, 6) and batch.targets[:, 0].tolist() == [0] * 3 + [1] * 6
     assert batch.ignore.shape == (8, 5)
 
@@ -90,7 +91,7 @@ def test_augmentation_is_seeded_per_epoch_and_sample() -> None:
         for sample in (dataset[0], dataset[1]):
             cx, cy, w, h = sample.targets[:, 1:].T
             assert (w >= 2).all() and (h >= 2).all()
-            assert (cx - w / 2 >= -1e-3).all() and (cx + w / 2 <= 640 + 1e-3).all()
+            assert (cx - w / 2 >= -1e-3).all() and (cx + w / 2 <= 736 + 1e-3).all()
             assert (cy - h / 2 >= -1e-3).all() and (cy + h / 2 <= 224 + 1e-3).all()
 
 

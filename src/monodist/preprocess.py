@@ -1,8 +1,8 @@
 """Frame -> network input: aspect-preserving letterbox, and the way back for boxes.
 
-The network input is the frame resized by one gain (long side to `imgsz`) and padded with grey
-(114) to a rectangle whose sides are multiples of the model's largest stride, so a 1242x375 KITTI
-frame runs at 640x224 rather than 640x640 (a third of the work). The padding is centred, as in
+The network input is a rectangle whose sides are multiples of the model's largest stride, sized
+from `imgsz` by `letterbox_shape` (a 1242x375 KITTI frame runs at 736x224 rather than 640x640),
+and the frame resized by one gain into it, the rest padded with grey (114) and centred as in
 YOLOv7's `letterbox(auto=True)`. Static-shape models get exactly their fixed (H, W) instead.
 """
 
@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 PAD_VALUE = 114  # grey, as in YOLOv7 training (in 0..255; 114/255 in the tensor)
+MAX_FILL = 1.2  # the most letterbox_shape widens the long side beyond imgsz (KITTI: 1.15)
 
 
 @dataclass(frozen=True)
@@ -48,8 +49,16 @@ class Letterbox:
 
 
 def letterbox_shape(frame_hw: tuple[int, int], imgsz: int, stride: int = 32) -> tuple[int, int]:
-    """(H, W) of the network input for a frame: long side `imgsz`, short side scaled by the same
-    gain, both rounded up to a multiple of `stride` (1242x375 at 640 -> (224, 640))."""
+    """(H, W) of the network input for a frame: its short side is the frame's at a long side of
+    `imgsz`, rounded up to a multiple of `stride`; its long side is as long as the frame reaches
+    when scaled to fill that short side, in whole strides (never shorter than `imgsz`).
+
+    Why fill: rounding the short side up leaves rows of padding the network computes on for
+    nothing (31 of KITTI's 224 rows at a 640 long side). Widening the rectangle instead shows the
+    frame 15 % larger for 7 % more time: 1242x375 -> (224, 736), where 640 gave vehicle AP50 /
+    AP70 0.526 / 0.191 and 736 gives 0.590 / 0.229 on the validation drives (models/README.md);
+    1280x720 -> (384, 672); a square or 4:3 frame fills its rectangle already.
+    """
     h, w = frame_hw
     if h <= 0 or w <= 0:
         raise ValueError(f"frame size must be positive, got {frame_hw}")
@@ -58,7 +67,12 @@ def letterbox_shape(frame_hw: tuple[int, int], imgsz: int, stride: int = 32) -> 
     def up(v: float) -> int:
         return max(stride, math.ceil(round(v, 6) / stride) * stride)
 
-    return up(h * gain), up(w * gain)
+    short, long = min(h, w), max(h, w)
+    side = up(short * gain)
+    # A frame whose short side is a sliver of a stride would grow without bound: at most 1.2x.
+    fill = math.floor(round(long * side / short, 6) / stride) * stride
+    across = max(up(long * gain), min(fill, up(long * gain * MAX_FILL)))
+    return (side, across) if h <= w else (across, side)
 
 
 def fitted_size(

@@ -1,11 +1,10 @@
 """KITTI object frames as a torch Dataset: the paper's 7:3 split, letterboxing, augmentation.
 
-Each frame is letterboxed onto a stride-aligned rectangle, not a square: the long side is
-`imgsz` and the short side the smallest multiple of the stride that holds the frame (KITTI's
-1242x375 frames give 640x224 at imgsz 640, 1248x384 at 1248; a 16:9 dashcam frame 640x384), the
-sizes `monodist detect` runs at, so no compute is spent on padding. Frames of one rectangle form
-a bucket and `BucketBatchSampler` draws each batch from one bucket, so batches stack. Passing
-`shape` puts every frame on that one rectangle instead.
+Each frame is letterboxed onto the stride-aligned rectangle `monodist detect` runs it at
+(`monodist.preprocess.letterbox_shape`), not a square: KITTI's 1242x375 frames give 736x224 at
+imgsz 640 and 1248x384 at 1248, a 16:9 dashcam frame 672x384, so little compute goes to
+padding. Frames of one rectangle form a bucket and `BucketBatchSampler` draws each batch from one
+bucket, so batches stack. Passing `shape` puts every frame on that one rectangle instead.
 
 Decoded images are kept in memory at the largest size augmentation asks for (1 + scale times
 the letterbox scale), so a frame is decoded once per worker, not once per epoch.
@@ -32,6 +31,7 @@ from torch.utils.data import Dataset, Sampler
 from monodist import kitti
 from monodist.ap import GroundTruth
 from monodist.errors import MonodistError
+from monodist.preprocess import letterbox_shape
 from monodist.train.augment import (
     PAD_VALUE,
     AugmentConfig,
@@ -84,17 +84,11 @@ def read_split(out: Path) -> tuple[list[str], list[str]]:
     return parts[0], parts[1]
 
 
-def input_shape(sizes: Sequence[tuple[int, int]], imgsz: int, stride: int = 32) -> tuple[int, int]:
-    """(height, width) of the rectangle holding every (w, h) frame with its long side at imgsz."""
+def input_shape(size: tuple[int, int], imgsz: int, stride: int = 32) -> tuple[int, int]:
+    """(height, width) a (w, h) frame trains at: the rectangle `monodist detect` runs it at."""
     if imgsz % stride:
         raise MonodistError(f"imgsz {imgsz} is not a multiple of the model stride {stride}")
-    need_w = max(w * min(imgsz / w, imgsz / h) for w, h in sizes)
-    need_h = max(h * min(imgsz / w, imgsz / h) for w, h in sizes)
-    # 1e-6: a frame that fits exactly (square, or long side == imgsz) must not round up a step.
-    return (
-        min(imgsz, math.ceil(need_h / stride - 1e-6) * stride),
-        min(imgsz, math.ceil(need_w / stride - 1e-6) * stride),
-    )
+    return letterbox_shape((size[1], size[0]), imgsz, stride)
 
 
 @dataclass(frozen=True)
@@ -183,7 +177,7 @@ class KittiDataset(Dataset[Sample]):
         self.root = Path(root)
         self.classes = tuple(classes)
         self.frames = load_frames(self.root, frame_ids, self.classes, ignore_types)
-        self.shapes = [shape or input_shape([f.size], imgsz, stride) for f in self.frames]
+        self.shapes = [shape or input_shape(f.size, imgsz, stride) for f in self.frames]
         self.augment = augment
         self.seed = seed
         self.epoch = 0

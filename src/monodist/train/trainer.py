@@ -159,7 +159,7 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
 
     train_set, val_set = make_datasets(config, train_ids, val_ids, int(model.strides.max()))
 
-    # Batches come from one input rectangle each (KITTI 640x224, 16:9 640x384, ...); workers
+    # Batches come from one input rectangle each (KITTI 736x224, 16:9 672x384, ...); workers
     # persist so that each keeps its decoded-image cache across epochs.
     train_sampler = BucketBatchSampler(train_set, config.batch, shuffle=True, seed=config.seed)
     loader_args = dict(
