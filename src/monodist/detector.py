@@ -201,12 +201,12 @@ class OnnxDetector:
     """Run a YOLO-style ONNX detector on BGR frames; one session for the detector's life.
 
     model: path of the .onnx. names: class names overriding (or, for a model without monodist
-    metadata, supplying) the model's. imgsz: long side of the letterboxed input (default from
-    the metadata), or a fixed (H, W) every frame is letterboxed to (multiples of the stride); a
-    fixed-shape model always runs at its shape. conf / iou: score threshold and
-    NMS IoU. classes: keep only these class names. threads: onnxruntime intra-op threads
-    (default: onnxruntime's choice, all cores). device: cpu, cuda, cuda:N or auto. max_det: most
-    boxes per frame, best first.
+    metadata, supplying) the model's. imgsz: size of the letterboxed input
+    (`monodist.preprocess.letterbox_shape`; default from the metadata), or a fixed (H, W) every
+    frame is letterboxed to (multiples of the stride); a fixed-shape model always runs at its
+    shape. conf / iou: score threshold and NMS IoU. classes: keep only these class names.
+    threads: onnxruntime intra-op threads (default: onnxruntime's choice, all cores). device:
+    cpu, cuda, cuda:N or auto. max_det: most boxes per frame, best first.
     """
 
     def __init__(

@@ -136,7 +136,7 @@ def eval_(
         int | None,
         typer.Option(
             min=32,
-            help="Long side of the network input. Default: the model's.",
+            help="Network input size, as for detect. Default: the model's.",
             rich_help_panel=MODEL,
         ),
     ] = None,

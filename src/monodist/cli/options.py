@@ -192,7 +192,8 @@ ImgszOpt = Annotated[
     int | None,
     typer.Option(
         min=32,
-        help="Long side of the network input. Default: the model's (640).",
+        help="Network input size: the long side before the frame fills its rectangle (KITTI "
+        "at 640 runs at 736x224). Default: the model's (640).",
         rich_help_panel=MODEL,
     ),
 ]

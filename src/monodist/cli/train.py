@@ -138,7 +138,7 @@ def train(
     imgsz: Annotated[
         int | None,
         typer.Option(
-            min=32, help="Long side of the input (x32). Default: 640.", rich_help_panel=MODEL
+            min=32, help="Input size (x32), as for detect. Default: 640.", rich_help_panel=MODEL
         ),
     ] = None,
     lr0: Annotated[
