@@ -20,16 +20,34 @@ Without --model, a random-init cbam-yolov7-tiny is exported (and quantised to in
 frames at hand) with monodist.train.export, which needs torch; a random-init model finds no
 boxes at conf 0.25, so --conf 0.01 shows the cost of NMS with many candidates.
 
+With --clip, systems side by side on a video instead, each in its own process, in alternating
+rounds: monodist (the shipped fp32 and int8 models on the CPU provider, fp32 on the OpenVINO
+plugin when it is installed; fused distance, tracking on, no frames written) beside
+Ultralytics (`--ultralytics PYTHON`: an environment with `ultralytics` installed, running
+`--ultralytics-model`, e.g. a dynamic yolov8n ONNX) and the official YOLOv7 `detect.py`
+(`--yolov7 REPO --yolov7-python PYTHON --yolov7-weights PT`, `--nosave`) where they are given.
+Per run: start-up (process start to first frame), steady-state frames/s (after the first 10
+frames) and whole-process frames/s; the table has their medians and, per system, the median
+over rounds of its steady frames/s over monodist fp32's in the same round.
+
 KITTI frames: (c) KITTI Vision Benchmark Suite (Geiger et al., CVPR 2012), CC BY-NC-SA 3.0.
 
 Usage: python benchmarks/bench_detect.py [--model M.onnx] [--int8-model M8.onnx] [--json OUT]
+       python benchmarks/bench_detect.py --clip examples/video/udacity_highway_1280x720.mp4
+           --calib examples/video/udacity_highway_1280x720.intrinsics.json [--rounds 3]
+           [--ultralytics ~/venvs/ul/bin/python --ultralytics-model yolov8n.onnx]
+           [--yolov7 ~/yolov7 --yolov7-python ~/venvs/y7/bin/python --yolov7-weights yolov7-tiny.pt]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -187,6 +205,126 @@ def print_tables(results: dict[str, dict[str, object]]) -> None:
         )
 
 
+# --- systems side by side on a clip (--clip) ------------------------------------------------
+
+WARM_FRAMES = 10  # frames before the steady-state clock starts
+
+# Each driver prints FRAME once per finished frame; the parent timestamps the lines as they come.
+MONODIST_DRIVER = """
+import sys
+from pathlib import Path
+from monodist.camera import CalibrationSource
+from monodist.detector import OnnxDetector
+from monodist.distance import get_method
+from monodist.io.sinks import Sink
+from monodist.pipeline import run
+from monodist.track.stage import TrackingOptions
+
+class Tick(Sink):
+    def write(self, result):
+        print("FRAME", flush=True)
+
+clip, calib, model, device, conf = sys.argv[1:6]
+detector = OnnxDetector(Path(model), conf=float(conf), device=device)
+run([clip], detector, CalibrationSource.from_options(Path(calib)), get_method("fused"), [Tick()],
+    progress=False, tracking=TrackingOptions())
+"""
+ULTRALYTICS_DRIVER = """
+import sys
+from ultralytics import YOLO
+clip, model, conf, imgsz = sys.argv[1:5]
+for _ in YOLO(model, task="detect").predict(
+    clip, stream=True, conf=float(conf), imgsz=int(imgsz), device="cpu", verbose=False
+):
+    print("FRAME", flush=True)
+"""
+# detect.py prints one "... Done. (x ms) Inference, (y ms) NMS" line a frame
+YOLOV7_FRAME = re.compile(r"Done\. \(")
+
+
+def systems(args: argparse.Namespace) -> dict[str, tuple[list[str], Path | None, re.Pattern]]:
+    """name -> (command, working folder, pattern of a per-frame output line)."""
+    from monodist.detector import default_model_path
+
+    tick = re.compile(r"^FRAME$")
+    clip, calib, conf = str(args.clip.resolve()), str(args.calib.resolve()), str(args.clip_conf)
+    runs = {
+        "monodist fp32": ("fp32", "cpu"),
+        "monodist int8": ("int8", "cpu"),
+    }
+    if _openvino_installed():
+        runs["monodist fp32, OpenVINO plugin"] = ("fp32", "openvino")
+    out = {}
+    for name, (precision, device) in runs.items():
+        model = str(default_model_path(precision))
+        out[name] = ([sys.executable, "-c", MONODIST_DRIVER, clip, calib, model, device, conf],
+                     None, tick)  # fmt: skip
+    if args.ultralytics:
+        model, python = str(args.ultralytics_model.resolve()), os.path.abspath(args.ultralytics)
+        command = [python, "-c", ULTRALYTICS_DRIVER, clip, model, conf, "640"]
+        out["Ultralytics"] = (command, None, tick)
+    if args.yolov7:
+        command = [
+            # abspath, not resolve: a venv's python is a symlink that must stay one
+            os.path.abspath(args.yolov7_python), "-u", "detect.py", "--weights",
+            str(args.yolov7_weights.resolve()), "--source", clip, "--conf-thres", conf,
+            "--device", "cpu", "--nosave", "--no-trace",
+        ]  # fmt: skip
+        out["YOLOv7 detect.py"] = (command, args.yolov7, YOLOV7_FRAME)
+    return out
+
+
+def _openvino_installed() -> bool:
+    try:
+        import onnxruntime_ep_openvino  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def time_process(command: list[str], cwd: Path | None, frame_line: re.Pattern) -> dict:
+    """Start-up, steady-state and whole-process figures of one run of a system."""
+    env = dict(os.environ, ORT_DISABLE_TELEMETRY="1", PYTHONUNBUFFERED="1")
+    with tempfile.TemporaryFile("w+") as errors:
+        start = time.perf_counter()
+        proc = subprocess.Popen(
+            command, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=errors, text=True
+        )
+        assert proc.stdout is not None
+        ticks = [time.perf_counter() - start for line in proc.stdout if frame_line.search(line)]
+        code = proc.wait()
+        whole = time.perf_counter() - start
+        if code or len(ticks) <= WARM_FRAMES + 1:
+            errors.seek(0)
+            last = (errors.read().strip().splitlines() or ["no output"])[-1]
+            raise SystemExit(f"{command[0]} exited {code} after {len(ticks)} frames: {last}")
+    steady = (len(ticks) - 1 - WARM_FRAMES) / (ticks[-1] - ticks[WARM_FRAMES])
+    return {"frames": len(ticks), "startup_s": ticks[0], "steady_fps": steady,
+            "whole_fps": len(ticks) / whole}  # fmt: skip
+
+
+def compare_systems(args: argparse.Namespace) -> dict:
+    """Alternating rounds of every system; medians and paired ratios to monodist fp32."""
+    found = systems(args)
+    runs: dict[str, list[dict]] = {name: [] for name in found}
+    for _ in range(args.rounds):
+        for name, (command, cwd, pattern) in found.items():
+            runs[name].append(time_process(command, cwd, pattern))
+    base = [r["steady_fps"] for r in runs["monodist fp32"]]
+    print(f"CPU {cpu_features().describe()}; {args.clip.name}, conf {args.clip_conf}, "
+          f"{args.rounds} alternating rounds (medians)")  # fmt: skip
+    print("| system | steady frames/s | / monodist fp32 | whole-process frames/s | start-up s |")
+    print("|---|---:|---:|---:|---:|")
+    table = {}
+    for name, rows in runs.items():
+        ratio = statistics.median(r["steady_fps"] / b for r, b in zip(rows, base, strict=True))
+        row = {k: statistics.median(r[k] for r in rows) for k in rows[0]} | {"ratio": ratio}
+        table[name] = row
+        print(f"| {name} | {row['steady_fps']:.1f} | {ratio:.2f} | {row['whole_fps']:.1f} "
+              f"| {row['startup_s']:.1f} |")  # fmt: skip
+    return table
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, help="fp32 ONNX (default: export a random-init one)")
@@ -199,7 +337,27 @@ def main() -> None:
     parser.add_argument("--block", type=int, default=8, help="frames per timed block")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
+    clip = parser.add_argument_group("systems side by side on a video")
+    clip.add_argument("--clip", type=Path, help="video to run every system on")
+    clip.add_argument("--calib", type=Path, help="the clip's intrinsics (monodist)")
+    clip.add_argument("--clip-conf", type=float, default=0.5, help="score threshold for all")
+    clip.add_argument("--ultralytics", type=Path, help="python of an environment with ultralytics")
+    clip.add_argument("--ultralytics-model", type=Path, help="model for Ultralytics (.onnx/.pt)")
+    clip.add_argument("--yolov7", type=Path, help="clone of the official YOLOv7 repository")
+    clip.add_argument("--yolov7-python", type=Path, help="python of an environment for it")
+    clip.add_argument("--yolov7-weights", type=Path, help="e.g. yolov7-tiny.pt")
     args = parser.parse_args()
+    if args.clip:
+        if args.calib is None:
+            parser.error("--clip needs --calib (the clip's intrinsics)")
+        if args.ultralytics and not args.ultralytics_model:
+            parser.error("--ultralytics needs --ultralytics-model")
+        if args.yolov7 and not (args.yolov7_python and args.yolov7_weights):
+            parser.error("--yolov7 needs --yolov7-python and --yolov7-weights")
+        table = compare_systems(args)
+        if args.json:
+            args.json.write_text(json.dumps({"clip": str(args.clip), "systems": table}, indent=2))
+        return
 
     png = (KITTI / "image_2" / f"{args.frame}.png").read_bytes()
     with tempfile.TemporaryDirectory(prefix="monodist-bench-") as tmp:
