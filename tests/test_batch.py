@@ -157,6 +157,30 @@ def test_run_writes_mirrored_outputs_manifest_and_summary(tmp_path: Path, model:
     assert not list(out.rglob("*.partial"))
 
 
+def test_save_tracks_writes_each_inputs_mot_file(tmp_path: Path, model: Path) -> None:
+    root = archive(tmp_path / "archive")
+    out = tmp_path / "out"
+    result = batch(root, "--out", out, "--model", model, "--save-tracks", "mot", "-q")
+    assert result.exit_code == 0, result.output
+    tracks = sorted(p.relative_to(out).as_posix() for p in out.rglob("tracks/*.txt"))
+    assert tracks == [
+        "cam_a/clip1.mp4/tracks/clip1.mp4.txt",
+        "cam_a/clip2.avi/tracks/clip2.avi.txt",
+        "cam_a/seq/tracks/seq.txt",
+        "cam_b/drive.mp4/tracks/drive.mp4.txt",
+    ]
+    # the same file `detect --save-tracks mot` writes for that clip
+    single = tmp_path / "single"
+    args = ["detect", root / "cam_a" / "clip1.mp4", "--calib", root / "cam_a" / "calib.txt"]
+    args += ["--model", model, "--out", single, "--save-tracks", "mot", "--no-frames", "-q"]
+    assert runner.invoke(app, list(map(str, args))).exit_code == 0
+    mot = (out / tracks[0]).read_text()
+    assert mot and mot == (single / "tracks" / "clip1.txt").read_text()
+    first = next(e for e in lines(out / "manifest.jsonl") if e["path"] == "cam_a/clip1.mp4")
+    assert "cam_a/clip1.mp4/tracks" in first["outputs"]
+    assert not list(out.rglob("*.partial"))
+
+
 def test_resume_skips_done_inputs_and_redoes_changed_ones(tmp_path: Path, model: Path) -> None:
     root = archive(tmp_path / "archive")
     out = tmp_path / "out"

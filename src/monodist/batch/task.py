@@ -62,6 +62,7 @@ class DetectOptions:
     max_pixels: int | None = MAX_PIXELS
     save_video: bool = False
     save_labels: str | None = None  # "kitti": OUT/<input>/labels/<stem>/<frame>.txt
+    save_tracks: str | None = None  # "mot": OUT/<input>/tracks/<stem>.txt (tracked inputs)
     threads: int = 1  # onnxruntime intra-op threads per worker
     device: str = "cpu"  # what runs the model (monodist.detector: cpu, openvino, cuda, auto)
     tracking: TrackingOptions | None = None
@@ -155,20 +156,21 @@ class _Partials:
     csv: Path
     video: Path  # folders: the sinks write files inside
     labels: Path
+    tracks: Path
     events_csv: Path
     events: Path
 
     @classmethod
     def under(cls, out_dir: Path) -> _Partials:
         tag = f".{os.getpid()}{PARTIAL}"
-        names = ("detections.csv", "video", "labels", "events.csv", "events")
+        names = ("detections.csv", "video", "labels", "tracks", "events.csv", "events")
         return cls(*(out_dir / (name + tag) for name in names))
 
     def discard(self) -> None:
         """Remove whatever was not published."""
         for file in (self.csv, self.events_csv):
             file.unlink(missing_ok=True)
-        for folder in (self.video, self.labels, self.events):
+        for folder in (self.video, self.labels, self.tracks, self.events):
             shutil.rmtree(folder, ignore_errors=True)
 
 
@@ -288,6 +290,10 @@ def _run(
         from monodist.io.kitti_results import KittiLabelSink
 
         sinks.append(KittiLabelSink(partials.labels))
+    if options.save_tracks == "mot":
+        from monodist.io.mot import MotSink
+
+        sinks.append(MotSink(partials.tracks))
     events = _event_sink(options, partials)
     if events is not None:
         sinks.append(events)
@@ -354,13 +360,13 @@ def _event_sink(options: DetectOptions, partials: _Partials) -> EventSink | None
 
 def _publish(partials: _Partials, result: InputResult, *, events_on: bool) -> None:
     """Rename the finished outputs to their final names (each rename is atomic; an earlier
-    run's labels folder is removed first)."""
+    run's labels or tracks folder is removed first)."""
     out_dir = partials.csv.parent
-    if partials.labels.is_dir():
-        final_labels = out_dir / "labels"
-        shutil.rmtree(final_labels, ignore_errors=True)
-        os.replace(partials.labels, final_labels)
-        result.outputs.append(final_labels.name)
+    for partial, name in ((partials.labels, "labels"), (partials.tracks, "tracks")):
+        if partial.is_dir():
+            shutil.rmtree(out_dir / name, ignore_errors=True)
+            os.replace(partial, out_dir / name)
+            result.outputs.append(name)
     final_csv = out_dir / "detections.csv"
     if not partials.csv.exists():  # no frame had a box: still write the header-only CSV
         from monodist.io.sinks import CSV_HEADER
