@@ -21,11 +21,12 @@ frames at hand) with monodist.train.export, which needs torch; a random-init mod
 boxes at conf 0.25, so --conf 0.01 shows the cost of NMS with many candidates.
 
 With --clip, systems side by side on a video instead, each in its own process, in alternating
-rounds: monodist (the shipped fp32 and int8 models on the CPU provider, fp32 on the OpenVINO
-plugin when it is installed; fused distance, tracking on, no frames written) beside
-Ultralytics (`--ultralytics PYTHON`: an environment with `ultralytics` installed, running
-`--ultralytics-model`, e.g. a dynamic yolov8n ONNX) and the official YOLOv7 `detect.py`
-(`--yolov7 REPO --yolov7-python PYTHON --yolov7-weights PT`, `--nosave`) where they are given.
+rounds: monodist (the shipped fp32 and int8 models, or --model / --int8-model, on the CPU
+provider, fp32 also on the OpenVINO plugin when it is installed; fused distance, tracking on,
+no frames written) beside Ultralytics (`--ultralytics PYTHON`: an environment with
+`ultralytics` installed, running `--ultralytics-model`, e.g. a dynamic yolov8n ONNX) and the
+official YOLOv7 `detect.py` (`--yolov7 REPO --yolov7-python PYTHON --yolov7-weights PT`,
+`--nosave`) where they are given.
 Per run: start-up (process start to first frame), steady-state frames/s (after the first 10
 frames) and whole-process frames/s; the table has their medians and, per system, the median
 over rounds of its steady frames/s over monodist fp32's in the same round.
@@ -254,9 +255,10 @@ def systems(args: argparse.Namespace) -> dict[str, tuple[list[str], Path | None,
     }
     if _openvino_installed():
         runs["monodist fp32, OpenVINO plugin"] = ("fp32", "openvino")
+    given = {"fp32": args.model, "int8": args.int8_model}
     out = {}
     for name, (precision, device) in runs.items():
-        model = str(default_model_path(precision))
+        model = str(given[precision] or default_model_path(precision))
         out[name] = ([sys.executable, "-c", MONODIST_DRIVER, clip, calib, model, device, conf],
                      None, tick)  # fmt: skip
     if args.ultralytics:
@@ -333,7 +335,9 @@ def main() -> None:
     parser.add_argument("--frame", default="000001", help="KITTI object frame id")
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     parser.add_argument("--conf", type=float, default=0.25)
-    parser.add_argument("--rounds", type=int, default=5, help="timed blocks per measurement")
+    parser.add_argument(
+        "--rounds", type=int, default=5, help="timed blocks per measurement (--clip: rounds)"
+    )
     parser.add_argument("--block", type=int, default=8, help="frames per timed block")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--json", type=Path, default=None, help="write the results here")
