@@ -253,7 +253,7 @@ def systems(args: argparse.Namespace) -> dict[str, tuple[list[str], Path | None,
         "monodist fp32": ("fp32", "cpu"),
         "monodist int8": ("int8", "cpu"),
     }
-    if _openvino_installed():
+    if _openvino_loads():
         runs["monodist fp32, OpenVINO plugin"] = ("fp32", "openvino")
     given = {"fp32": args.model, "int8": args.int8_model}
     out = {}
@@ -276,10 +276,15 @@ def systems(args: argparse.Namespace) -> dict[str, tuple[list[str], Path | None,
     return out
 
 
-def _openvino_installed() -> bool:
+def _openvino_loads() -> bool:
+    """Whether `--device openvino` can run here: the plugin installed and loading, the same
+    check the detector makes (an installed plugin that fails to load is skipped, not run)."""
+    from monodist import openvino
+    from monodist.runtime import import_onnxruntime
+
     try:
-        import onnxruntime_ep_openvino  # noqa: F401
-    except ImportError:
+        openvino.load(import_onnxruntime())
+    except openvino.OpenVinoUnavailable:
         return False
     return True
 
