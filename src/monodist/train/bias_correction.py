@@ -67,7 +67,8 @@ def correct_biases(
     probe = onnx.ModelProto()
     probe.CopyFrom(model)
     outputs = {o.name for o in probe.graph.output}
-    for name in dict.fromkeys(node.input[0] for node in convs):
+    wanted = dict.fromkeys(node.input[0] for node in convs)  # each conv input once, in order
+    for name in wanted:
         if name not in outputs:
             value = helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None)
             probe.graph.output.append(value)
@@ -78,7 +79,6 @@ def correct_biases(
         probe.SerializeToString(), options, providers=["CPUExecutionProvider"]
     )
     names = [o.name for o in session.get_outputs()]
-    wanted = {node.input[0] for node in convs}
     sums: dict[str, np.ndarray] = {}
     count = 0
     for x in inputs:
