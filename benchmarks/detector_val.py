@@ -11,7 +11,7 @@ IDF1 with their own boxes, beside the labelled boxes'. Times are per frame, on t
 
 Usage: python benchmarks/detector_val.py --data /work/cache/detector --teachers ../shared/teachers
            [--model models/default.onnx --model models/default-int8.onnx] [--no-teachers]
-           [--ensemble fastestdet --ensemble yolo-fastestv2 --ensemble nanodet-m-416 ...]
+           [--ensemble yolox-nano,nanodet-m-416,nanodet-m-320 --ensemble fastestdet,...]
            [--tracking] [--threads 2] [--json OUT.json]
 """
 
@@ -116,8 +116,8 @@ def main() -> None:
     parser.add_argument("--model", type=Path, action="append", default=None)
     parser.add_argument("--no-teachers", action="store_true")
     parser.add_argument(
-        "--ensemble", action="append", default=None, metavar="TEACHER",
-        help="teachers of the ensemble row (repeatable; default all: the labeller used four)",
+        "--ensemble", action="append", default=None, metavar="A,B,...",
+        help="the teachers of one ensemble row (repeatable; default: one row of all teachers)",
     )  # fmt: skip
     parser.add_argument("--tracking", action="store_true", help="also sequence 0002, end to end")
     parser.add_argument("--threads", type=int, default=2)
@@ -142,14 +142,18 @@ def main() -> None:
         rows.append(row(path.name, score(val, path.name, model), model.ms))
     if not args.no_teachers:
         runs = TeacherRuns(load_teachers(args.teachers))
+        ensembles = [e.split(",") for e in args.ensemble or [",".join(runs.seconds)]]
+        unknown = {n for names in ensembles for n in names} - set(runs.seconds)
+        if unknown:
+            parser.error(f"--ensemble: no teacher named {', '.join(sorted(unknown))}")
         for teacher in runs.teachers:
             result = score(val, teacher.name, runs.single(teacher))
             ms = 1000 * runs.seconds[teacher.name] / result.frames
             rows.append(row(teacher.name, result, ms))
-        names = args.ensemble or [t.name for t in runs.teachers]
-        result = score(val, "ensemble", lambda image: runs.ensemble(image, names))
-        ms = 1000 * sum(runs.seconds[n] for n in names) / result.frames
-        rows.append(row(f"ensemble (WBF) of {', '.join(names)}", result, ms))
+        for names in ensembles:
+            result = score(val, "ensemble", lambda image, n=names: runs.ensemble(image, n))
+            ms = 1000 * sum(runs.seconds[n] for n in names) / result.frames
+            rows.append(row(f"ensemble (WBF) of {', '.join(names)}", result, ms))
     n_frames = len(list((val / "label_2").glob("*.txt")))
     kind = "held-out drives" if args.frames.startswith("val") else "TRAINING frames (optimistic)"
     print_table(f"{val}: {n_frames} frames of {kind}", rows)

@@ -195,6 +195,27 @@ def test_wbf_fuses_overlapping_boxes_to_the_weighted_mean() -> None:
     assert fused.score[0] == pytest.approx((0.9 + 3 * 0.3) / 4)
 
 
+def test_wbf_counts_each_model_once_and_keeps_visiting_order() -> None:
+    a = np.array([[0, 0, 100, 100], [2, 2, 102, 102]], np.float32)  # two boxes of one model
+    b = np.array([[300, 0, 400, 100], [1, 1, 101, 101]], np.float32)
+    fused = weighted_boxes_fusion(
+        [a, b], [np.array([0.5, 0.7]), np.array([0.6, 0.6])], [np.zeros(2), np.zeros(2)]
+    )
+    assert len(fused) == 2
+    # members by weighted score: a[1] (0.7), then b's two boxes at 0.6 in input order, a[0]
+    assert fused.members[0].tolist() == [1, 3, 0]  # indices into a then b
+    assert fused.n_models[0] == 2
+    assert fused.score[0] == pytest.approx((0.7 + 0.6) / 2)  # a counts once, with its best
+    assert fused.members[1].tolist() == [2] and fused.score[1] == pytest.approx(0.3)
+    # equal fused scores keep the order in which the clusters were started
+    tie = weighted_boxes_fusion(
+        [np.array([[0, 0, 10, 10], [50, 0, 60, 10]], np.float32)],
+        [np.array([0.4, 0.4])],
+        [np.array([1, 0])],
+    )
+    assert [m.tolist() for m in tie.members] == [[0], [1]]
+
+
 def test_wbf_keeps_disjoint_boxes_and_other_labels_apart() -> None:
     a = np.array([[0, 0, 50, 50], [200, 0, 250, 50]], np.float32)
     b = np.array([[0, 0, 50, 50]], np.float32)

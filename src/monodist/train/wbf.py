@@ -69,44 +69,60 @@ def weighted_boxes_fusion(
     model = model.astype(np.int64)
     weighted = all_scores * w[model]
 
-    fused: list[np.ndarray] = []  # current fused box of each cluster
-    fused_label: list[int] = []
-    clusters: list[list[int]] = []
-    for i in np.argsort(-weighted, kind="stable"):
-        if all_scores[i] < skip_thr:
-            continue
-        best = -1
-        if fused:
-            same = np.flatnonzero(np.asarray(fused_label) == all_labels[i])
-            if len(same):
-                iou = _iou_one(all_boxes[i], np.asarray(fused)[same])
-                if iou.max() > iou_thr:
-                    best = int(same[int(iou.argmax())])
-        if best < 0:
-            clusters.append([int(i)])
-            fused.append(all_boxes[i].copy())
-            fused_label.append(int(all_labels[i]))
-        else:
-            clusters[best].append(int(i))
-            idx = np.asarray(clusters[best])
-            fused[best] = (weighted[idx, None] * all_boxes[idx]).sum(0) / max(
-                weighted[idx].sum(), 1e-12
-            )
+    visit = np.argsort(-weighted, kind="stable")
+    visit = visit[all_scores[visit] >= skip_thr]
+    position = np.empty(len(all_boxes), np.int64)
+    position[visit] = np.arange(len(visit))
+    # Boxes of different labels never meet, so each label is clustered on its own, in visiting
+    # order. A cluster's box is the running sum of weight * box over the running sum of weight.
+    cluster_of = np.full(len(all_boxes), -1, np.int64)
+    fused_parts, label_parts, first_parts = [], [], []
+    n_clusters = 0
+    for label in np.unique(all_labels[visit]):
+        members = visit[all_labels[visit] == label]
+        fused = np.zeros((len(members), 4))  # rows :k are the clusters' current boxes
+        box_sum = np.zeros((len(members), 4))
+        weight_sum = np.zeros(len(members))
+        first = np.zeros(len(members), np.int64)  # visiting position of a cluster's first box
+        k = 0
+        for i in members:
+            best = -1
+            if k:
+                iou = _iou_one(all_boxes[i], fused[:k])
+                best = int(iou.argmax())
+                if iou[best] <= iou_thr:
+                    best = -1
+            if best < 0:  # a new cluster, at the box itself
+                best, k = k, k + 1
+                first[best], fused[best] = position[i], all_boxes[i]
+            box_sum[best] += weighted[i] * all_boxes[i]
+            weight_sum[best] += weighted[i]
+            if first[best] != position[i]:  # a box joined: the cluster's box moves
+                fused[best] = box_sum[best] / max(weight_sum[best], 1e-12)
+            cluster_of[i] = n_clusters + best
+        fused_parts.append(fused[:k])
+        label_parts.append(np.full(k, label, np.int64))
+        first_parts.append(first[:k])
+        n_clusters += k
+    fused = np.concatenate([np.zeros((0, 4)), *fused_parts])
+    fused_label = np.concatenate([np.zeros(0, np.int64), *label_parts])
+    started = np.concatenate([np.zeros(0, np.int64), *first_parts])
 
-    score = np.zeros(len(clusters))
-    n_in = np.zeros(len(clusters), np.int64)
-    for k, idx in enumerate(clusters):
-        best_per_model: dict[int, float] = {}
-        for i in idx:
-            m = int(model[i])
-            best_per_model[m] = max(best_per_model.get(m, 0.0), float(all_scores[i]))
-        score[k] = sum(w[m] * s for m, s in best_per_model.items()) / w.sum()
-        n_in[k] = len(best_per_model)
-    order = np.argsort(-score, kind="stable")
+    # each model counts once per cluster, with its best score there
+    best_score = np.zeros((n_clusters, n_models))
+    present = np.zeros((n_clusters, n_models), bool)
+    np.maximum.at(best_score, (cluster_of[visit], model[visit]), all_scores[visit])
+    present[cluster_of[visit], model[visit]] = True
+    score = (best_score * w).sum(axis=1) / w.sum()
+    # sorted by fused score; ties keep the order in which the clusters were started
+    order = np.lexsort((started, -score))
+    members_sorted = visit[np.argsort(cluster_of[visit], kind="stable")]
+    bounds = np.cumsum(np.bincount(cluster_of[visit], minlength=n_clusters))[:-1]
+    members_of = np.split(members_sorted, bounds)
     return FusedBoxes(
-        xyxy=np.asarray(fused, np.float32).reshape(-1, 4)[order],
+        xyxy=fused[order].astype(np.float32),
         score=score[order].astype(np.float32),
-        label=np.asarray(fused_label, np.int64)[order],
-        n_models=n_in[order],
-        members=tuple(np.asarray(clusters[k], np.int64) for k in order),
+        label=fused_label[order],
+        n_models=present.sum(axis=1)[order],
+        members=tuple(members_of[k] for k in order),
     )
