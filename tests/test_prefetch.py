@@ -73,6 +73,44 @@ def test_ctrl_c_in_the_consumer_stops_the_reader() -> None:
     assert source.thread is not None and not source.thread.is_alive()
 
 
+def test_ctrl_c_while_the_reader_starts_stops_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the signal can land in Thread.start() after the thread began: no `with` block is entered
+    source = Counting(10_000, delay=0.001)
+    ahead = Prefetch(source)
+    start = threading.Thread.start
+
+    def start_then_interrupt(thread: threading.Thread) -> None:
+        start(thread)
+        while source.read < 3:  # the reader is reading
+            time.sleep(0.001)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(threading.Thread, "start", start_then_interrupt)
+    with pytest.raises(KeyboardInterrupt), ahead:
+        pass
+    assert source.thread is not None and not source.thread.is_alive()
+
+
+def test_a_second_ctrl_c_still_waits_for_the_reader(monkeypatch: pytest.MonkeyPatch) -> None:
+    source = Counting(10_000, delay=0.001)
+    join = threading.Thread.join
+    calls = []
+
+    def interrupted_once(thread: threading.Thread, timeout: float | None = None) -> None:
+        calls.append(timeout)
+        if len(calls) == 1:
+            raise KeyboardInterrupt  # the second Ctrl-C, while __exit__ waits
+        join(thread, timeout)
+
+    with pytest.raises(KeyboardInterrupt), Prefetch(source) as ahead:
+        monkeypatch.setattr(threading.Thread, "join", interrupted_once)
+        for item in ahead:
+            if item == 3:
+                raise KeyboardInterrupt
+    monkeypatch.undo()
+    assert len(calls) > 1 and source.thread is not None and not source.thread.is_alive()
+
+
 def test_depth_must_be_positive() -> None:
     with pytest.raises(ValueError, match="depth"):
         Prefetch([], depth=0)

@@ -58,7 +58,13 @@ class Prefetch(Generic[T]):
             self._put(_Raised(error))
 
     def __enter__(self) -> Prefetch[T]:
-        self._thread.start()
+        try:
+            self._thread.start()
+        except BaseException:
+            # Ctrl-C can land in start() after the thread began, and then no `with` block runs
+            # __exit__: stop the reader here, or it reads on while the source is closed
+            self.__exit__()
+            raise
         return self
 
     def __iter__(self) -> Iterator[T]:
@@ -72,7 +78,15 @@ class Prefetch(Generic[T]):
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
+        interrupted = False
         while self._thread.is_alive():  # free a reader blocked on a full queue
-            with contextlib.suppress(queue.Empty):
-                self._queue.get_nowait()
-            self._thread.join(_POLL_S)
+            try:
+                with contextlib.suppress(queue.Empty):
+                    self._queue.get_nowait()
+                self._thread.join(_POLL_S)
+            except KeyboardInterrupt:
+                # a second Ctrl-C: still wait for the reader (one frame at most), since the
+                # caller closes the source next and a capture released mid-read can crash
+                interrupted = True
+        if interrupted:
+            raise KeyboardInterrupt
