@@ -3,8 +3,9 @@
 Validation (never trained on, `monodist.train.holdout`): every labelled KITTI object frame of the
 validation drives, as `OUT/val/object`, and tracking sequence 0002 (drive 0011) as
 `OUT/val/tracking`. Training: the other labelled object frames with their real labels, plus every
-still and a stride-sampled share of every clip in `shared/`, labelled by the five-teacher
-ensemble (docs/pseudolabels.md), minus any source from a validation drive. The pool is labelled
+still and a stride-sampled share of every clip in `shared/`, labelled by a teacher
+ensemble (`--teacher`, default all five; the shipped model's pool used four; docs/pseudolabels.md
+measures the choice), minus any source from a validation drive. The pool is labelled
 in two processes (stills | clips + KITTI) into OUT/pseudo_stills and OUT/pseudo_clips, then
 viewed as one KITTI folder `OUT/train` of symlinks (`write_training_view`).
 `OUT/paste_positions.txt` holds the boxes of whole vehicles of the 3,755 labels-only KITTI frames
