@@ -57,6 +57,8 @@ def main() -> None:
     frames += labelled_frames(args.data / "val/tracking", need_images=True)[:: args.seq_stride]
     if args.cache is not None and args.cache.exists():
         outputs = pickle.loads(args.cache.read_bytes())
+        if set(outputs) != {f.key for f in frames}:
+            parser.error(f"--cache {args.cache} holds other frames than {args.data}: delete it")
     else:
         teachers, tiling = load_teachers(args.teachers), TilingConfig()
         outputs = {}
