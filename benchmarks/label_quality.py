@@ -78,7 +78,8 @@ def main() -> None:
     for ensemble in args.ensemble:
         names = ensemble.split(",")
         for high in args.high or [LabelConfig.high]:
-            config = LabelConfig(high=high)
+            # (a one-teacher "ensemble" cannot have the two votes a label needs)
+            config = LabelConfig(high=high, min_teachers=min(LabelConfig.min_teachers, len(names)))
             fused_runs, label_runs = [], []
             for f in frames:
                 fused = fuse_teachers(
