@@ -4,8 +4,8 @@ Validation (never trained on, `monodist.train.holdout`): every labelled KITTI ob
 validation drives, as `OUT/val/object`, and tracking sequence 0002 (drive 0011) as
 `OUT/val/tracking`. Training: the other labelled object frames with their real labels, plus every
 still and a stride-sampled share of every clip in `shared/`, labelled by a teacher
-ensemble (`--teacher`, default all five; the shipped model's pool used four; docs/pseudolabels.md
-measures the choice), minus any source from a validation drive. The pool is labelled
+ensemble (`--teacher`; by default the three whose labels measured best, docs/pseudolabels.md; the
+shipped model's pool used four), minus any source from a validation drive. The pool is labelled
 in two processes (stills | clips + KITTI) into OUT/pseudo_stills and OUT/pseudo_clips, then
 viewed as one KITTI folder `OUT/train` of symlinks (`write_training_view`).
 `OUT/paste_positions.txt` holds the boxes of whole vehicles of the 3,755 labels-only KITTI frames
@@ -40,6 +40,9 @@ from monodist.train.holdout import (
 from monodist.train.pseudolabel import build_pseudo_dataset
 
 SUBDIRS = ("image_2", "label_2", "calib")
+# the ensemble whose written labels matched KITTI's best on the validation drives
+# (benchmarks/label_quality.py; docs/pseudolabels.md): the two fast teachers pulled it down
+BEST_TEACHERS = ("yolox-nano", "nanodet-m-416", "nanodet-m-320")
 
 
 def link(src: Path, dst: Path) -> None:
@@ -90,7 +93,8 @@ def main() -> None:
     parser.add_argument("--frames-per-clip", type=int, default=30)
     parser.add_argument(
         "--teacher", action="append", default=None,
-        help="use only this teacher (repeatable; default: all five)",
+        help="a teacher of the labelling ensemble (repeatable; default: the three whose labels "
+        f"measured best on the validation drives, {', '.join(BEST_TEACHERS)})",
     )  # fmt: skip
     parser.add_argument("--skip-labelling", action="store_true", help="reuse OUT/pseudo_*")
     parser.add_argument("--repeat-wide", type=int, default=3, help="copies of KITTI-shaped frames")
@@ -144,7 +148,11 @@ def label_pool(args: argparse.Namespace, parts: dict[str, Path]) -> None:
     videos = [v for v in videos if not from_validation_drive(v)]
     print(f"pool: {len(stills)} stills, {len(videos)} clips (about {args.frames_per_clip} each)")
 
-    common = dict(teachers_dir=args.shared / "teachers", teacher_names=args.teacher, overwrite=True)
+    common = dict(
+        teachers_dir=args.shared / "teachers",
+        teacher_names=args.teacher or list(BEST_TEACHERS),
+        overwrite=True,
+    )
     jobs = [
         dict(out=parts["s"], kitti_dirs=[], videos=[], stills=stills),
         dict(
