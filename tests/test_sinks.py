@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -208,6 +210,30 @@ def test_background_writer_keeps_order_and_hands_errors_over() -> None:
     writer.close()
     writer.close()  # idempotent
     assert done[-1] == 20
+
+
+def test_ctrl_c_while_the_writer_closes_waits_for_its_jobs(monkeypatch: pytest.MonkeyPatch) -> None:
+    # a daemon thread still encoding when the interpreter exits aborts the process
+    done: list[int] = []
+    writer = BackgroundWriter(depth=2)
+    for i in range(4):  # the queue fills: close() must wait for room for its end marker
+        writer.submit(lambda i=i: (time.sleep(0.05), done.append(i)))
+    thread = writer._thread
+    join = threading.Thread.join
+    calls: list[float | None] = []
+
+    def interrupted_once(self: threading.Thread, timeout: float | None = None) -> None:
+        calls.append(timeout)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        join(self, timeout)
+
+    monkeypatch.setattr(threading.Thread, "join", interrupted_once)
+    with pytest.raises(KeyboardInterrupt):
+        writer.close()
+    monkeypatch.undo()
+    assert thread is not None and not thread.is_alive()
+    assert done == [0, 1, 2, 3] and len(calls) > 1
 
 
 # ---------------------------------------------------------------------------------------------

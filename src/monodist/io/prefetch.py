@@ -17,9 +17,10 @@ import threading
 from collections.abc import Iterable, Iterator
 from typing import Generic, TypeVar
 
+from monodist.io.threads import POLL_S, wait_for
+
 T = TypeVar("T")
 _END = object()  # the source is exhausted
-_POLL_S = 0.1  # how often a blocked reader checks whether it should stop
 
 
 class _Raised:
@@ -42,7 +43,7 @@ class Prefetch(Generic[T]):
         """Queue `item` unless asked to stop first; whether it was queued."""
         while not self._stop.is_set():
             try:
-                self._queue.put(item, timeout=_POLL_S)
+                self._queue.put(item, timeout=POLL_S)
                 return True
             except queue.Full:
                 continue
@@ -63,6 +64,7 @@ class Prefetch(Generic[T]):
         except BaseException:
             # Ctrl-C can land in start() after the thread began, and then no `with` block runs
             # __exit__: stop the reader here, or it reads on while the source is closed
+            # (monodist.io.threads says why that is fatal)
             self.__exit__()
             raise
         return self
@@ -78,15 +80,9 @@ class Prefetch(Generic[T]):
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
-        interrupted = False
-        while self._thread.is_alive():  # free a reader blocked on a full queue
-            try:
-                with contextlib.suppress(queue.Empty):
-                    self._queue.get_nowait()
-                self._thread.join(_POLL_S)
-            except KeyboardInterrupt:
-                # a second Ctrl-C: still wait for the reader (one frame at most), since the
-                # caller closes the source next and a capture released mid-read can crash
-                interrupted = True
-        if interrupted:
-            raise KeyboardInterrupt
+        wait_for(self._thread, between=self._free_reader)
+
+    def _free_reader(self) -> None:
+        """Take an item so a reader blocked on a full queue sees the stop."""
+        with contextlib.suppress(queue.Empty):
+            self._queue.get_nowait()

@@ -11,9 +11,12 @@ the loop back rather than filling memory with frames.
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 from collections.abc import Callable
+
+from monodist.io.threads import wait_for
 
 DEPTH = 4  # jobs waiting at most (each holds one annotated frame)
 
@@ -26,6 +29,7 @@ class BackgroundWriter:
         self._queue: queue.Queue[Callable[[], None] | None] = queue.Queue(maxsize=depth)
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
+        self._end_pending = False  # close() still has to queue the end marker
 
     def submit(self, job: Callable[[], None]) -> None:
         """Queue `job` (blocks while the queue is full); first raises an earlier job's error."""
@@ -44,10 +48,18 @@ class BackgroundWriter:
     def close(self) -> None:
         """Finish the queued jobs and stop the thread (idempotent); raise a pending error."""
         if self._thread is not None:
-            self._queue.put(None)
-            self._thread.join()
+            self._end_pending = True
+            # the thread ends after the queued jobs; a Ctrl-C meanwhile is raised after that
+            wait_for(self._thread, between=self._offer_end)
             self._thread = None
         self._raise()
+
+    def _offer_end(self) -> None:
+        """Queue the end marker unless the queue is full (the next poll tries again)."""
+        if self._end_pending:
+            with contextlib.suppress(queue.Full):
+                self._queue.put_nowait(None)
+                self._end_pending = False
 
     def _run(self) -> None:
         while True:
