@@ -77,20 +77,27 @@ def main() -> None:
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for ensemble in args.ensemble:
         names = ensemble.split(",")
+        config = LabelConfig()
+        fused = [
+            fuse_teachers(
+                [outputs[f.key][n] for n in names], None, config.wbf_iou, config.truck_share
+            )
+            for f in frames
+        ]  # the fusion does not depend on `high`: once per ensemble
+        riders = [pair_riders(objects, config.rider_overlap, config.low) for objects in fused]
+        is_vehicle = [np.isin(objects.kind, (KIND_CAR, KIND_TRUCK)) for objects in fused]
+        fused_runs = [
+            vehicles(o.xyxy[v], o.score[v]) for o, v in zip(fused, is_vehicle, strict=True)
+        ]
+        fa50, fa70 = (evaluate_ap(fused_runs, truths, ("vehicle",), t) for t in (0.5, 0.7))
         for high in args.high or [LabelConfig.high]:
             # (a one-teacher "ensemble" cannot have the two votes a label needs)
             config = LabelConfig(high=high, min_teachers=min(LabelConfig.min_teachers, len(names)))
-            fused_runs, label_runs = [], []
-            for f in frames:
-                fused = fuse_teachers(
-                    [outputs[f.key][n] for n in names], None, config.wbf_iou, config.truck_share
-                )
-                labels = assign_labels(pair_riders(fused, config.rider_overlap, config.low), config)
-                is_vehicle = np.isin(fused.kind, (KIND_CAR, KIND_TRUCK))
-                fused_runs.append(vehicles(fused.xyxy[is_vehicle], fused.score[is_vehicle]))
+            label_runs = []
+            for objects in riders:
+                labels = assign_labels(objects, config)
                 written = np.isin(np.array(labels.types, dtype=object), ("Car", "Truck"))
                 label_runs.append(vehicles(labels.xyxy[written], labels.score[written]))
-            fa50, fa70 = (evaluate_ap(fused_runs, truths, ("vehicle",), t) for t in (0.5, 0.7))
             at50, at70 = (evaluate_ap(label_runs, truths, ("vehicle",), t) for t in (0.5, 0.7))
             n_labels = sum(len(d) for d in label_runs)
             print(
