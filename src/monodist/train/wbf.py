@@ -95,9 +95,10 @@ def weighted_boxes_fusion(
             if best < 0:  # a new cluster, at the box itself
                 best, k = k, k + 1
                 first[best], fused[best] = position[i], all_boxes[i]
-            box_sum[best] += weighted[i] * all_boxes[i]
-            weight_sum[best] += weighted[i]
-            if first[best] != position[i]:  # a box joined: the cluster's box moves
+                box_sum[best], weight_sum[best] = weighted[i] * all_boxes[i], weighted[i]
+            else:  # the box joins: the cluster's box moves to the new weighted mean
+                box_sum[best] += weighted[i] * all_boxes[i]
+                weight_sum[best] += weighted[i]
                 fused[best] = box_sum[best] / max(weight_sum[best], 1e-12)
             cluster_of[i] = n_clusters + best
         fused_parts.append(fused[:k])
