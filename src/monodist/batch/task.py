@@ -259,7 +259,7 @@ def _run(
 ) -> None:
     from monodist import pipeline
     from monodist.camera import CalibrationSource
-    from monodist.io.sinks import CsvSink, VideoSink
+    from monodist.io.sinks import CsvSink, optional_sinks
     from monodist.io.sources import open_source
 
     if task.kind == "empty":
@@ -284,16 +284,11 @@ def _run(
     source.stem = Path(task.rel).name if task.rel != "." else "root"
     stats = _Stats(report)
     sinks: list[Sink] = [CsvSink(partials.csv), stats]
-    if options.save_video:
-        sinks.append(VideoSink(partials.video))
-    if options.save_labels == "kitti":
-        from monodist.io.kitti_results import KittiLabelSink
-
-        sinks.append(KittiLabelSink(partials.labels))
-    if options.save_tracks == "mot":
-        from monodist.io.mot import MotSink
-
-        sinks.append(MotSink(partials.tracks))
+    sinks += optional_sinks(
+        video=partials.video if options.save_video else None,
+        labels=partials.labels if options.save_labels == "kitti" else None,
+        tracks=partials.tracks if options.save_tracks == "mot" else None,
+    )
     events = _event_sink(options, partials)
     if events is not None:
         sinks.append(events)

@@ -190,7 +190,7 @@ def detect(
         from monodist.detector import OnnxDetector, read_names_file
         from monodist.distance import get_method
         from monodist.io.live import LiveOptions
-        from monodist.io.sinks import CsvSink, FrameSink, Sink, VideoSink
+        from monodist.io.sinks import CsvSink, FrameSink, Sink, optional_sinks
 
         if not fps > 0:
             raise MonodistError(f"--fps must be a positive number, got {fps:g}")
@@ -202,16 +202,11 @@ def detect(
         sinks: list[Sink] = [CsvSink(out / "detections.csv")]
         if not no_frames:
             sinks.append(FrameSink(out / "frames"))
-        if save_video:
-            sinks.append(VideoSink(out))
-        if save_labels is LabelFormat.kitti:
-            from monodist.io.kitti_results import KittiLabelSink
-
-            sinks.append(KittiLabelSink(out / "labels"))
-        if save_tracks is TrackFormat.mot:
-            from monodist.io.mot import MotSink
-
-            sinks.append(MotSink(out / "tracks"))
+        sinks += optional_sinks(
+            video=out if save_video else None,
+            labels=out / "labels" if save_labels is LabelFormat.kitti else None,
+            tracks=out / "tracks" if save_tracks is TrackFormat.mot else None,
+        )
         event_sink = _event_sink(events, tracking, out)
         if event_sink is not None:
             sinks.append(event_sink)

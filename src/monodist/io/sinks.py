@@ -452,3 +452,26 @@ class VideoSink(Sink):
 
     def outputs(self) -> list[Path]:
         return list(self._paths)
+
+
+def optional_sinks(
+    *, video: Path | None = None, labels: Path | None = None, tracks: Path | None = None
+) -> list[Sink]:
+    """The sinks `detect` and `batch` add on request: an annotated video in the folder `video`,
+    KITTI label files in `labels`, MOT track files in `tracks` (None: not written).
+
+    One place for both commands, so an input gives the same outputs either way; the label and
+    track writers are imported only when asked for.
+    """
+    sinks: list[Sink] = []
+    if video is not None:
+        sinks.append(VideoSink(video))
+    if labels is not None:
+        from monodist.io.kitti_results import KittiLabelSink
+
+        sinks.append(KittiLabelSink(labels))
+    if tracks is not None:
+        from monodist.io.mot import MotSink
+
+        sinks.append(MotSink(tracks))
+    return sinks
