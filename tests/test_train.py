@@ -236,6 +236,49 @@ def test_train_writes_checkpoints_and_resumes_exactly(
         train(small_config(tmp_path / "empty", resume=True), progress=False)
 
 
+def test_a_run_stopped_within_an_epoch_resumes_from_the_batch_it_reached(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # both frames train (split 1.0), one per batch: 2 batches an epoch; last.pt after each batch
+    config = dict(epochs=2, batch=1, split=1.0, checkpoint_s=0.0)
+    straight = tmp_path / "straight"
+    train(small_config(straight, **config), progress=False)
+
+    out = tmp_path / "stopped"
+    real_save = trainer.save_checkpoint
+
+    def stop_after_first_batch_of_epoch_2(path: Path, ckpt: dict) -> None:
+        real_save(path, ckpt)
+        if ckpt["epoch"] == 1 and ckpt.get("train_state", {}).get("epoch_start"):
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(trainer, "save_checkpoint", stop_after_first_batch_of_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        train(small_config(out, **config), progress=False)
+    monkeypatch.setattr(trainer, "save_checkpoint", real_save)
+    partial = load_checkpoint(out / "last.pt")
+    assert partial["epoch"] == 1 and partial["train_state"]["epoch_start"]["batches"] == 1
+
+    skipped: list[int] = []
+    real_epoch = trainer.train_one_epoch
+
+    def record(*args: object, **kwargs: object) -> object:
+        skipped.append(kwargs["start"].batches)  # type: ignore[attr-defined]
+        return real_epoch(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "train_one_epoch", record)
+    train(small_config(out, **config, resume=True), progress=False)
+    assert skipped == [1]  # only epoch 2's second batch ran again
+    assert "and 1 batches of epoch 2" in (out / "train.log").read_text()
+    resumed, direct = load_checkpoint(out / "last.pt"), load_checkpoint(straight / "last.pt")
+    assert resumed["epoch"] == direct["epoch"] == 2 and "epoch_start" not in resumed["train_state"]
+    for name, tensor in direct["state_dict"].items():
+        assert torch.equal(resumed["state_dict"][name], tensor), name
+    with (out / "results.csv").open() as a, (straight / "results.csv").open() as b:
+        losses = [[row[k] for k in ("box", "obj", "cls")] for row in csv.DictReader(a)]
+        assert losses == [[row[k] for k in ("box", "obj", "cls")] for row in csv.DictReader(b)]
+
+
 def test_init_copies_matching_tensors(tmp_path: Path) -> None:
     source = build_model(ModelConfig("yolov7-tiny", 80))
     target = build_model(ModelConfig("cbam-yolov7-tiny", 5))

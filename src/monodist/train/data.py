@@ -377,9 +377,11 @@ class BucketBatchSampler(Sampler[list[int]]):
     ) -> None:
         self.buckets = list(dataset.buckets.values())
         self.batch_size, self.shuffle, self.seed, self.epoch = batch_size, shuffle, seed, 0
+        self.skip = 0
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        """Draw the batches of `epoch`, leaving out its first `skip` (done before a resume)."""
+        self.epoch, self.skip = epoch, skip
 
     def __iter__(self) -> Iterator[list[int]]:
         rng = np.random.default_rng([self.seed, self.epoch])
@@ -390,7 +392,7 @@ class BucketBatchSampler(Sampler[list[int]]):
             batches += [order[i : i + size] for i in range(0, len(order), size)]
         if self.shuffle:
             batches = [batches[i] for i in rng.permutation(len(batches))]
-        return iter(batches)
+        return iter(batches[self.skip :])
 
     def __len__(self) -> int:
-        return sum(math.ceil(len(b) / self.batch_size) for b in self.buckets)
+        return sum(math.ceil(len(b) / self.batch_size) for b in self.buckets) - self.skip

@@ -18,7 +18,10 @@ models and inputs are channels-last, and `amp` means bfloat16 autocast on CPUs w
 
 `--resume` is exact: the loader order is seeded by (seed, epoch) and augmentation by
 (seed, epoch, sample), and the checkpoint holds raw and EMA weights, optimizer, scaler and RNG
-state, so an interrupted run continues as if it had not stopped.
+state, so an interrupted run continues as if it had not stopped. Within an epoch `last.pt` is
+also written every `checkpoint_s` seconds (with the batches done and their loss sums): an epoch
+of the default detector's pool takes 10-25 minutes on a 2-core CPU, and a session that stops
+mid-epoch loses at most those seconds, not the epoch.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from __future__ import annotations
 import csv
 import math
 import time
+from collections.abc import Callable
 from copy import deepcopy
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
@@ -97,6 +101,7 @@ class TrainConfig:
     cls: float = 0.3
     amp: bool = True  # autocast: float16 on CUDA, bfloat16 on CPUs with native bf16
     val_every: int = 1
+    checkpoint_s: float = 300.0  # within an epoch, write last.pt this often (0: every batch)
     val_data: Path | None = None  # validate on this KITTI folder (all of it) instead of a split
     paste_positions: Path | None = None  # copy-paste: text file of normalised vehicle boxes
     conf_thres: float = 0.001  # validation NMS settings (YOLO's test.py values)
@@ -107,7 +112,19 @@ class TrainConfig:
 FINE_TUNE_EMA_UPDATES = 10_600
 
 # Settings a resumed run may change; everything else comes from the checkpoint.
-RESUME_OVERRIDES = ("data", "out", "epochs", "device", "workers", "resume", "val_data")
+RESUME_OVERRIDES = (
+    "data", "out", "epochs", "device", "workers", "resume", "val_data", "checkpoint_s",
+)  # fmt: skip
+
+
+@dataclass
+class EpochStart:
+    """Where an epoch begins: at batch 0, or where a mid-epoch checkpoint left it (the batches
+    done, the sums of their (box, obj, cls) losses, and the seconds they took)."""
+
+    batches: int = 0
+    loss_sum: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    seconds: float = 0.0
 
 
 def train(config: TrainConfig, progress: bool = True) -> Path:
@@ -195,20 +212,35 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         f"{fit:.1%} of training boxes fit an anchor (anchor_t 4.0)"
     )
 
-    start_epoch, best_fitness, metrics = 0, -1.0, {}
+    start_epoch, best_fitness, metrics, start = 0, -1.0, {}, EpochStart()
     if resumed is not None:
         start_epoch, best_fitness, metrics = _restore(resumed, model, ema, optimizer, scaler)
-        log(f"resume {out / 'last.pt'}: epoch {start_epoch} done, best fitness {best_fitness:.4f}")
+        start = EpochStart(**resumed["train_state"].get("epoch_start", {}))
+        within = f" and {start.batches} batches of epoch {start_epoch + 1}" if start.batches else ""
+        log(
+            f"resume {out / 'last.pt'}: epoch {start_epoch} done{within}, "
+            f"best fitness {best_fitness:.4f}"
+        )
 
     results = ResultsCsv(out / "results.csv", names)
     for epoch in range(start_epoch, config.epochs):
-        started = time.perf_counter()
+        started = time.perf_counter() - start.seconds
         train_set.set_epoch(epoch)
-        train_sampler.set_epoch(epoch)  # batches of this epoch
+        train_sampler.set_epoch(epoch, skip=start.batches)  # batches of this epoch still to do
+
+        # (bound now: the last validation's figures, as this epoch has none yet)
+        def save_within(
+            done: EpochStart, epoch: int = epoch, metrics: dict = metrics, best=best_fitness
+        ) -> None:
+            ckpt = make_checkpoint(config, epoch, metrics, model, ema, optimizer, scaler, best)
+            ckpt["train_state"]["epoch_start"] = asdict(done)
+            save_checkpoint(out / "last.pt", ckpt)
+
         train_parts, lr = train_one_epoch(
             model, train_loader, compute_loss, optimizer, scaler, ema, config, epoch, progress,
-            amp_dtype,
+            amp_dtype, start=start, save_within=save_within,
         )  # fmt: skip
+        start = EpochStart()
 
         last_epoch = epoch + 1 == config.epochs
         if (epoch + 1) % config.val_every == 0 or last_epoch:
@@ -253,15 +285,21 @@ def train_one_epoch(
     epoch: int,
     progress: bool = True,
     amp_dtype: torch.dtype | None = None,
+    start: EpochStart | None = None,
+    save_within: Callable[[EpochStart], None] | None = None,
 ) -> tuple[list[float], float]:
-    """One pass over the loader; returns the mean (box, obj, cls) losses and the last lr."""
+    """One pass over the loader (the batches after `start.batches`, which the sampler skips);
+    returns the mean (box, obj, cls) losses and the last lr. Every `config.checkpoint_s`
+    seconds `save_within` gets the epoch's state so far (a mid-epoch checkpoint)."""
     model.train()
+    start = start or EpochStart()
     device = next(model.parameters()).device
-    n_batches = len(loader)
+    n_batches = start.batches + len(loader)
     warmup_steps = round(config.warmup_epochs * n_batches)
-    parts_sum, lr = torch.zeros(3), config.lr0
+    parts_sum, lr = torch.tensor(start.loss_sum), config.lr0
+    began, saved = time.perf_counter() - start.seconds, time.perf_counter()
     bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, leave=False)
-    for i, batch in enumerate(bar):
+    for i, batch in enumerate(bar, start=start.batches):
         lr = set_learning_rate(optimizer, config, epoch, epoch * n_batches + i, warmup_steps)
         images = batch.images.to(device, non_blocking=True).float().div_(255)
         images = images.contiguous(memory_format=torch.channels_last)
@@ -281,6 +319,11 @@ def train_one_epoch(
         parts_sum += parts.cpu()
         box, obj, cls = (parts_sum / (i + 1)).tolist()
         bar.set_postfix(box=f"{box:.4f}", obj=f"{obj:.4f}", cls=f"{cls:.4f}", lr=f"{lr:.2e}")
+        now = time.perf_counter()
+        if save_within is not None and i + 1 < n_batches and now - saved >= config.checkpoint_s:
+            box_sum, obj_sum, cls_sum = parts_sum.tolist()
+            save_within(EpochStart(i + 1, (box_sum, obj_sum, cls_sum), now - began))
+            saved = time.perf_counter()
     return (parts_sum / max(n_batches, 1)).tolist(), lr
 
 
