@@ -10,13 +10,16 @@ Alternating rounds over the first N frames of a video, frames per second of:
   +frames   path+csv with annotated JPEG frames written by their background thread (what
             `detect` does by default)
   +frames sync  the same, each frame encoded and written in the loop's thread (as before)
+  +video    path+csv with the annotated H.264 video (`--save-video --no-frames`), encoded by
+            the sink's background thread
+  +video sync   the same, each frame encoded in the loop's thread (as before)
 
 Ratios are medians over rounds of (variant / bare) within a round, so a change of machine load
 hits both sides alike. Prints the CPU and its flags.
 
 Usage: python benchmarks/bench_video_loop.py examples/video/udacity_highway_1280x720.mp4
            --calib examples/video/udacity_highway_1280x720.intrinsics.json [--frames 38]
-           [--rounds 8] [--threads 2]
+           [--rounds 8] [--threads 2] [--variants path+csv,+video,+video sync]
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from monodist.cpu import cpu_features
 from monodist.detections import Detections
 from monodist.detector import OnnxDetector, default_model_path
 from monodist.distance import get_method
-from monodist.io.sinks import CsvSink, FrameResult, FrameSink
+from monodist.io.sinks import CsvSink, FrameResult, FrameSink, Sink, VideoSink
 from monodist.io.sources import open_source
 from monodist.pipeline import run
 from monodist.preprocess import letterbox
@@ -43,6 +46,14 @@ from monodist.track.stage import TrackingOptions
 
 class SyncFrameSink(FrameSink):
     """FrameSink encoding and writing each frame in the loop's thread, for comparison."""
+
+    def write(self, result: FrameResult) -> None:
+        super().write(result)
+        self._writer.drain()
+
+
+class SyncVideoSink(VideoSink):
+    """VideoSink encoding each frame in the loop's thread, for comparison."""
 
     def write(self, result: FrameResult) -> None:
         super().write(result)
@@ -67,6 +78,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=38)
     parser.add_argument("--rounds", type=int, default=8)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--variants", default=None, help="comma-separated subset (bare always)")
     args = parser.parse_args()
     model = args.model or default_model_path("fp32")
     detector = OnnxDetector(model, threads=args.threads)
@@ -76,10 +88,10 @@ def main() -> None:
     tensor, _ = letterbox(first, detector.letterbox_hw or detector.imgsz, detector.stride)
     detector.infer(tensor)  # warm-up
 
-    def path(det: object, csv: bool, frames: type[FrameSink] | None = None) -> float:
+    def path(det: object, csv: bool, extra: type[Sink] | None = None) -> float:
         with tempfile.TemporaryDirectory() as tmp:
-            sinks = [CsvSink(Path(tmp) / "detections.csv")] if csv else []
-            sinks += [frames(Path(tmp) / "frames")] if frames else []
+            sinks: list[Sink] = [CsvSink(Path(tmp) / "detections.csv")] if csv else []
+            sinks += [extra(Path(tmp) / "out")] if extra else []
             source = open_source(args.video, max_frames=args.frames)
             start = time.perf_counter()
             summary = run(
@@ -88,19 +100,29 @@ def main() -> None:
             )  # fmt: skip
             return summary.frames / (time.perf_counter() - start)
 
-    fps: dict[str, list[float]] = {
-        "bare": [], "path": [], "whole": [], "path+csv": [], "+frames": [], "+frames sync": []
-    }  # fmt: skip
+    variants = {
+        "path": lambda: path(detector, csv=False),
+        "whole": lambda: path(WholeFrame(detector), csv=False),
+        "path+csv": lambda: path(detector, csv=True),
+        "+frames": lambda: path(detector, csv=True, extra=FrameSink),
+        "+frames sync": lambda: path(detector, csv=True, extra=SyncFrameSink),
+        "+video": lambda: path(detector, csv=True, extra=VideoSink),
+        "+video sync": lambda: path(detector, csv=True, extra=SyncVideoSink),
+    }
+    if args.variants:
+        chosen = args.variants.split(",")
+        unknown = set(chosen) - set(variants)
+        if unknown:
+            parser.error(f"--variants: unknown {', '.join(sorted(unknown))}")
+        variants = {name: variants[name] for name in chosen}
+    fps: dict[str, list[float]] = {"bare": [], **{name: [] for name in variants}}
     for _ in range(args.rounds):
         start = time.perf_counter()
         for _ in range(args.frames):
             detector.infer(tensor)
         fps["bare"].append(args.frames / (time.perf_counter() - start))
-        fps["path"].append(path(detector, csv=False))
-        fps["whole"].append(path(WholeFrame(detector), csv=False))
-        fps["path+csv"].append(path(detector, csv=True))
-        fps["+frames"].append(path(detector, csv=True, frames=FrameSink))
-        fps["+frames sync"].append(path(detector, csv=True, frames=SyncFrameSink))
+        for name, run_variant in variants.items():
+            fps[name].append(run_variant())
     h, w = tensor.shape[2:]
     print(f"CPU: {cpu_features().describe()}; {model.name}, input {h}x{w}")
     print("| variant | frames/s (median) | / bare (median of paired rounds) |")

@@ -266,6 +266,32 @@ def test_video_sink_writes_h264_that_browsers_play(tmp_path: Path) -> None:
     assert data.index(b"moov") < data.index(b"mdat")
 
 
+def test_video_sink_encodes_in_the_background_and_hands_errors_over(tmp_path: Path) -> None:
+    pytest.importorskip("av")
+    source = sequence("clip", fps=10.0)
+    loop = threading.current_thread()
+    threads: set[threading.Thread] = set()
+    sink = VideoSink(tmp_path)
+    encode = sink._encode
+    sink._encode = lambda image: (threads.add(threading.current_thread()), encode(image))  # type: ignore[method-assign]
+    with sink:
+        sink.begin_source(source, "clip")
+        for i in range(3):
+            sink.write(result(source, i, detections()))
+        sink.end_source()  # waits for the file
+        assert (tmp_path / "clip.mp4").stat().st_size > 0
+    assert threads and loop not in threads
+
+    blocked = tmp_path / "blocked"
+    blocked.write_text("a file where the video folder should be")
+    sink = VideoSink(blocked)
+    with pytest.raises(OutputError, match="cannot write video"), sink:
+        sink.begin_source(source, "clip")
+        sink.write(result(source, 0, detections()))  # queued: the error comes one frame later
+        sink.write(result(source, 1, detections()))
+        sink.end_source()
+
+
 def test_video_sink_skips_single_images(tmp_path: Path) -> None:
     pytest.importorskip("av")
     source = ImageSource(Path("x.png"), "x.png", fps=10.0)

@@ -369,6 +369,11 @@ class VideoSink(Sink):
     are padded to even, and later frames of another size (a folder of mixed images) are resized
     to it. The rate is the source's fps / vid_stride. An interrupted run still closes the file
     properly (the encoder is flushed on close).
+
+    Frames are encoded by a background thread (`monodist.io.writer`; PyAV lets go of the GIL
+    while libx264 works): H.264 at 720p costs 25-50 ms of CPU a frame on 2 cores, which in the
+    loop's thread added to every frame. The container and stream belong to that thread; a write
+    error stops the run at the next frame, and the end of each source waits for its file.
     """
 
     needs_annotated = True
@@ -384,6 +389,8 @@ class VideoSink(Sink):
         self._stream: Any = None
         self._size: tuple[int, int] = (0, 0)  # frame size before padding (w, h)
         self._paths: list[Path] = []
+        self._writer = BackgroundWriter("monodist-video")
+        self._queued = False  # frames of the current source were handed to the writer
 
     def begin_source(self, source: FrameSource, stem: str) -> None:
         self.end_source()
@@ -410,13 +417,18 @@ class VideoSink(Sink):
         self._paths.append(path)
 
     def write(self, result: FrameResult) -> None:
-        import cv2
-
         if self._source is None:
             return
-        image = result.annotated
-        if image is None:
+        if result.annotated is None:
             raise ValueError("VideoSink needs annotated frames")
+        # the annotated frame is a fresh copy per frame: the thread may keep it
+        self._writer.submit(partial(self._encode, result.annotated))
+        self._queued = True
+
+    def _encode(self, image: np.ndarray) -> None:
+        """(writer thread) One frame into the current source's file, opened at its first."""
+        import cv2
+
         h, w = image.shape[:2]
         if self._container is None:
             self._open(w, h)
@@ -435,6 +447,14 @@ class VideoSink(Sink):
             raise OutputError(f"cannot write video: {e}", path=self._paths[-1]) from None
 
     def end_source(self) -> None:
+        if self._queued:
+            self._queued = False
+            self._writer.submit(self._finish)
+            self._writer.drain()
+        self._source = None
+
+    def _finish(self) -> None:
+        """(writer thread) Flush the encoder and close the current file."""
         if self._container is not None:
             container, self._container = self._container, None
             try:
@@ -445,10 +465,12 @@ class VideoSink(Sink):
                 raise OutputError(f"cannot write video: {e}", path=self._paths[-1]) from None
             finally:
                 self._stream = None
-        self._source = None
 
     def close(self) -> None:
-        self.end_source()
+        try:
+            self.end_source()
+        finally:
+            self._writer.close()
 
     def outputs(self) -> list[Path]:
         return list(self._paths)
