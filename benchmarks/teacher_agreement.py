@@ -82,7 +82,8 @@ def main() -> None:
     args = parser.parse_args()
 
     val_images = sorted((args.val / "image_2").iterdir())
-    val_teacher = args.work / "val_teacher_labels"
+    # one label set per teacher choice, reused by later runs with the same teachers
+    val_teacher = args.work / ("val_labels_" + "+".join(sorted(args.teacher or ["all"])))
     if not (val_teacher / "frames.csv").exists():
         build_pseudo_dataset(
             val_teacher, kitti_dirs=[], videos=[], stills=val_images,
