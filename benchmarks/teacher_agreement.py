@@ -21,6 +21,7 @@ import csv
 from pathlib import Path
 
 import numpy as np
+from detector_data import SUBDIRS, link  # benchmarks/, beside this script
 
 from monodist import kitti
 from monodist.detector import OnnxDetector
@@ -29,19 +30,15 @@ from monodist.io.sources import read_image
 from monodist.postprocess import box_iou
 from monodist.train.pseudolabel import build_pseudo_dataset
 
-SUBDIRS = ("image_2", "label_2", "calib")
-
 
 def training_view(pool: Path, source: str, out: Path) -> Path:
     """Symlinks to the pool's frames whose source path contains `source` (a KITTI folder)."""
     with open(pool / "frames.csv", newline="") as f:
         ids = [row["id"] for row in csv.DictReader(f) if source in row["source"]]
     for sub in SUBDIRS:
-        (out / sub).mkdir(parents=True, exist_ok=True)
         for frame_id in ids:
             (src,) = (pool / sub).glob(f"{frame_id}.*")
-            if not (out / sub / src.name).exists():
-                (out / sub / src.name).symlink_to(src.resolve())
+            link(src, out / sub / src.name)
     return out
 
 
