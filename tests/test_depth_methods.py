@@ -205,6 +205,13 @@ def test_learned_session_is_made_once(learned: LearnedDistance) -> None:
     assert learned(Detections.empty(NAMES), KITTI, FRAME).depth_m.shape == (0,)
 
 
+def test_learned_session_runs_in_the_calling_thread(learned: LearnedDistance) -> None:
+    # no thread pool of its own beside the detector's (monodist.depth.learned._one_thread)
+    options = learned._load().get_session_options()
+    assert (options.intra_op_num_threads, options.inter_op_num_threads) == (1, 1)
+    assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+
+
 def test_missing_model_is_a_user_error(tmp_path: Path) -> None:
     method = LearnedDistance(tmp_path / "nope.onnx")
     with pytest.raises(MonodistError, match="not found"):

@@ -81,7 +81,9 @@ class LearnedDistance:
             raise MonodistError("distance model not found", path=path)
         ort = import_onnxruntime()
         try:
-            session = ort.InferenceSession(str(path), providers=list(self.providers))
+            session = ort.InferenceSession(
+                str(path), sess_options=_one_thread(ort), providers=list(self.providers)
+            )
         except Exception as exc:  # onnxruntime raises its own exception types
             raise MonodistError(f"cannot load distance model: {exc}", path=path) from None
         missing = [p for p in self.providers if p not in session.get_providers()]
@@ -178,3 +180,18 @@ def configured(camera_height_m: float | None, model_path: Path | None) -> Learne
 def learned(dets: Detections, intrinsics: Intrinsics, frame_wh: tuple[int, int]) -> Detections:
     """DistanceMethod: `default_learned()(dets, intrinsics, frame_wh)`."""
     return default_learned()(dets, intrinsics, frame_wh)
+
+
+def _one_thread(ort: Any) -> Any:
+    """Session options for a model of microseconds: run it in the calling thread.
+
+    onnxruntime's defaults give a session a pool of one thread per core, spinning after each
+    run; beside the detector's session (its own pool, spinning off: monodist.detector) and, in
+    `monodist batch`, one process per worker, that is threads the cores do not have, for a model
+    too small to split. (Paired rounds on 2 cores showed no difference within the noise.)
+    """
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return options
