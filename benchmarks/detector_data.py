@@ -12,8 +12,8 @@ viewed as one KITTI folder `OUT/train` of symlinks (`write_training_view`).
 (not of validation drives) as frame fractions, where copy-paste puts vehicle crops.
 
 Usage: python benchmarks/detector_data.py --shared ../shared --out /work/cache/detector
-           [--frames-per-clip 30] [--teacher NAME ...] [--repeat-wide 3] [--thin camvid=2]
-           [--skip-labelling]
+           [--frames-per-clip 30] [--teacher NAME ...] [--scales 1.5,1,0.5,0] [--repeat-wide 3]
+           [--thin camvid=2] [--skip-labelling]
 """
 
 from __future__ import annotations
@@ -38,11 +38,17 @@ from monodist.train.holdout import (
     split_by_drive,
 )
 from monodist.train.pseudolabel import build_pseudo_dataset
+from monodist.train.teachers import TilingConfig
 
 SUBDIRS = ("image_2", "label_2", "calib")
 # the ensemble whose written labels matched KITTI's best on the validation drives
 # (benchmarks/label_quality.py; docs/pseudolabels.md): the two fast teachers pulled it down
 BEST_TEACHERS = ("yolox-nano", "nanodet-m-416", "nanodet-m-320")
+# the teachers' passes (monodist.train.teachers.TilingConfig): a pass at 1.5x the frame's size
+# lifted the best three's fused vehicle AP50 / AP70 on the validation drives from 0.772 / 0.511
+# to 0.808 / 0.604 for 2.4x their time (docs/pseudolabels.md); the shipped model's pool was
+# labelled with 1,0.5,0
+BEST_SCALES = "1.5,1,0.5,0"
 
 
 def link(src: Path, dst: Path) -> None:
@@ -80,6 +86,17 @@ def paste_positions(labels_only: Path, drives: dict[str, str]) -> np.ndarray:
     return np.clip(np.array(rows, np.float32), 0, 1)
 
 
+def scales(text: str) -> tuple[float, ...]:
+    """`--scales 1.5,1,0.5,0` -> (1.5, 1.0, 0.5, 0.0)."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not comma-separated numbers: {text!r}") from None
+    if not values or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"scales must be >= 0: {text!r}")
+    return values
+
+
 def label_part(kwargs: dict) -> str:
     os.environ["ORT_DISABLE_TELEMETRY"] = "1"
     manifest = build_pseudo_dataset(**kwargs, threads=1, progress=False)
@@ -95,6 +112,10 @@ def main() -> None:
         "--teacher", action="append", default=None,
         help="a teacher of the labelling ensemble (repeatable; default: the three whose labels "
         f"measured best on the validation drives, {', '.join(BEST_TEACHERS)})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--scales", default=BEST_SCALES, type=scales,
+        help="the teachers' passes: frame size factors, 0 = the whole frame in one square",
     )  # fmt: skip
     parser.add_argument("--skip-labelling", action="store_true", help="reuse OUT/pseudo_*")
     parser.add_argument("--repeat-wide", type=int, default=3, help="copies of KITTI-shaped frames")
@@ -151,6 +172,7 @@ def label_pool(args: argparse.Namespace, parts: dict[str, Path]) -> None:
     common = dict(
         teachers_dir=args.shared / "teachers",
         teacher_names=args.teacher or list(BEST_TEACHERS),
+        tiling=TilingConfig(scales=args.scales),
         overwrite=True,
     )
     jobs = [

@@ -61,6 +61,18 @@ def test_detect_kitti_frame(tmp_path: Path, model: Path) -> None:
     assert "1 frame, 2 boxes" in result.stdout
 
 
+def test_detect_tta_boxes_are_mirror_symmetric(tmp_path: Path, model: Path) -> None:
+    # the fake model sees no pixels, so its boxes on the mirrored frame land at mirror positions
+    out = tmp_path / "run"
+    result = detect(KITTI_PNG, "--model", model, "--calib", KITTI_CALIB, "--out", out, "--tta")
+    assert result.exit_code == 0, result.output
+    rows = read_rows(out / "detections.csv")
+    width = cv2.imread(str(KITTI_PNG)).shape[1]
+    centres = sorted((float(r["x1"]) + float(r["x2"])) / 2 for r in rows)
+    assert centres and np.allclose(centres, sorted(width - c for c in centres), atol=0.2)
+    assert all(float(r["score"]) >= 0.25 and float(r["distance_m"]) > 0 for r in rows)
+
+
 def test_detect_folder_with_video_and_options(tmp_path: Path, model: Path) -> None:
     folder = tmp_path / "seq"
     folder.mkdir()

@@ -114,6 +114,27 @@ def test_conf_nms_classes_and_max_det(tmp_path: Path) -> None:
         OnnxDetector(path, classes=["bus"])
 
 
+def test_tta_fuses_the_mirrored_pass_back_onto_the_frame(tmp_path: Path) -> None:
+    # The fake model sees no pixels: on the mirrored input it puts each box where it was, so
+    # flipped back it lands at the mirror position. A centred car is where both passes agree.
+    centred = OnnxDetector(make_model(tmp_path / "c.onnx", [CAR]), tta=True)(KITTI_FRAME)
+    plain = OnnxDetector(make_model(tmp_path / "c.onnx", [CAR]))(KITTI_FRAME)
+    assert len(centred) == 1
+    np.testing.assert_allclose(centred.xyxy, plain.xyxy, atol=1e-3)
+    np.testing.assert_allclose(centred.score, plain.score, rtol=1e-6)
+
+    left = [0.2, 0.5, 0.1, 0.5, 0.9, 0.8, 0.1]  # seen by one pass at x 0.2, by the other at 0.8
+    path = make_model(tmp_path / "l.onnx", [left])
+    dets = OnnxDetector(path, tta=True)(KITTI_FRAME)
+    assert len(dets) == 2
+    np.testing.assert_allclose(dets.score, [0.36, 0.36], rtol=1e-6)  # half of 0.72 each
+    centres = np.sort((dets.xyxy[:, 0] + dets.xyxy[:, 2]) / 2)
+    np.testing.assert_allclose(centres, [1242 * 0.2, 1242 * 0.8], atol=1.0)
+    # scores stay above conf: a box that only one pass found is dropped when halved below it
+    assert len(OnnxDetector(path, tta=True, conf=0.4)(KITTI_FRAME)) == 0
+    assert len(OnnxDetector(path, tta=True, max_det=1)(KITTI_FRAME)) == 1
+
+
 def test_plain_static_model_with_names_file(tmp_path: Path) -> None:
     path = make_model(tmp_path / "yolov7.onnx", [CAR], names=None, static_hw=(640, 640))
     names_file = tmp_path / "kitti.names"

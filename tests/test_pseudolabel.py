@@ -44,7 +44,7 @@ from monodist.train.teachers import (
     select_multilabel,
     tile_origins,
 )
-from monodist.train.wbf import weighted_boxes_fusion
+from monodist.wbf import weighted_boxes_fusion
 
 DATA = Path(__file__).parent / "data"
 TEACHERS = DATA / "teachers"

@@ -206,7 +206,9 @@ class OnnxDetector:
     frame is letterboxed to (multiples of the stride); a fixed-shape model always runs at its
     shape. conf / iou: score threshold and NMS IoU. classes: keep only these class names.
     threads: onnxruntime intra-op threads (default: onnxruntime's choice, all cores). device:
-    cpu, cuda, cuda:N or auto. max_det: most boxes per frame, best first.
+    cpu, cuda, cuda:N or auto. max_det: most boxes per frame, best first. tta: also run the
+    mirrored frame and fuse the two passes' boxes (`flip_fused`): twice the model time, for
+    tighter boxes and better distances (models/README.md).
     """
 
     def __init__(
@@ -221,6 +223,7 @@ class OnnxDetector:
         threads: int | None = None,
         device: str = "cpu",
         max_det: int = 300,
+        tta: bool = False,
     ) -> None:
         model = Path(model)
         if not 0.0 <= conf <= 1.0 or not 0.0 <= iou <= 1.0:
@@ -258,7 +261,7 @@ class OnnxDetector:
             hw = self.input_hw or (self.stride, self.stride)
             width = self.infer(np.zeros((1, 3, *hw), np.float32)).shape[-1]
         self._check_width(width)
-        self.conf, self.iou, self.max_det = conf, iou, max_det
+        self.conf, self.iou, self.max_det, self.tta = conf, iou, max_det, tta
         self.class_ids = None if classes is None else self._class_ids(classes)
 
     def _input_size(
@@ -322,6 +325,25 @@ class OnnxDetector:
     def __call__(self, frame_bgr: np.ndarray) -> Detections:
         """One (H, W, 3) uint8 BGR frame -> its boxes in frame pixels, clipped to the frame."""
         tensor, box = letterbox(frame_bgr, self.letterbox_hw or self.imgsz, self.stride)
+        xyxy, score, class_id = self._boxes(tensor)  # network pixels
+        if self.tta:
+            # the letterbox's padding is centred, so the mirrored tensor is the mirrored frame's
+            mirrored = self._boxes(np.ascontiguousarray(tensor[..., ::-1]))
+            fused = flip_fused((xyxy, score, class_id), mirrored, tensor.shape[-1], self.max_det)
+            sure = fused[1] >= self.conf  # a box of one pass only has half its score
+            xyxy, score, class_id = (a[sure] for a in fused)
+        boxes = box.to_frame(xyxy)
+        # Boxes that lay wholly in the padding collapse to zero size when clipped: drop them.
+        real = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+        dets = Detections(boxes[real], score[real], class_id[real], self.names)
+        if self._box_noise is None:
+            return dets
+        # how much the box's own error adds to its depth's, from its height in network pixels
+        noise = self._box_noise.log_std(dets.height * box.scale)
+        return dets.with_data(box_log_std=noise.astype(np.float32))
+
+    def _boxes(self, tensor: np.ndarray) -> Boxes:
+        """One model run on a letterboxed (1, 3, H, W) tensor: its boxes after NMS, best first."""
         rows = self.infer(tensor)[0]  # (N, 5 + nc)
         self._check_width(rows.shape[-1])
         rows = rows.astype(np.float32, copy=False)  # fp16 models
@@ -333,15 +355,32 @@ class OnnxDetector:
             best = np.argpartition(-score, MAX_NMS)[:MAX_NMS]
             xyxy, score, class_id = xyxy[best], score[best], class_id[best]
         keep = batched_nms(xyxy, score, class_id, self.iou)[: self.max_det]
-        boxes = box.to_frame(xyxy[keep])
-        # Boxes that lay wholly in the padding collapse to zero size when clipped: drop them.
-        real = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
-        dets = Detections(boxes[real], score[keep][real], class_id[keep][real], self.names)
-        if self._box_noise is None:
-            return dets
-        # how much the box's own error adds to its depth's, from its height in network pixels
-        noise = self._box_noise.log_std(dets.height * box.scale)
-        return dets.with_data(box_log_std=noise.astype(np.float32))
+        return xyxy[keep], score[keep], class_id[keep]
+
+
+Boxes = tuple[np.ndarray, np.ndarray, np.ndarray]  # (N, 4) xyxy, (N,) score, (N,) class id
+
+TTA_IOU = 0.55  # boxes of the two passes closer than this are one object (WBF's usual value)
+
+
+def flip_fused(plain: Boxes, mirrored: Boxes, width: int, max_det: int = 300) -> Boxes:
+    """The boxes of a frame and of its mirror image (`width` pixels wide) as one list.
+
+    The mirrored pass's boxes are flipped back, then each object's two boxes are averaged,
+    weighted by score (weighted boxes fusion, `monodist.wbf`); a box only one pass found keeps
+    half its score. The network's errors on an image and on its mirror are partly independent,
+    so their mean box is tighter: on the validation drives vehicle AP70 0.229 -> 0.272 and Car
+    AbsRel on matches 0.111 -> 0.091 (models/README.md).
+    """
+    from monodist.wbf import weighted_boxes_fusion
+
+    back = mirrored[0].copy()
+    back[:, [0, 2]] = width - mirrored[0][:, [2, 0]]
+    fused = weighted_boxes_fusion(
+        [plain[0], back], [plain[1], mirrored[1]], [plain[2], mirrored[2]], iou_thr=TTA_IOU
+    )
+    n = min(len(fused), max_det)
+    return fused.xyxy[:n].astype(np.float32), fused.score[:n], fused.label[:n]
 
 
 def _protobuf_fields(data: memoryview) -> dict[int, list[int | memoryview]]:

@@ -92,6 +92,7 @@ class EvalConfig:
     distance_model: Path | None = None  # a train-distance regressor for learned and fused
     conf: float = 0.25
     imgsz: int | None = None
+    tta: bool = False  # the detector also runs the mirrored frame (monodist.detector.flip_fused)
     threads: int | None = None
     device: str = "cpu"  # where the model runs (monodist.detector: cpu, openvino, cuda, auto)
     track: bool = True  # tracking layout: also run the tracker and score it
@@ -390,6 +391,7 @@ def evaluate(
         detector = OnnxDetector(
             config.model,
             imgsz=config.imgsz,
+            tta=config.tta,
             conf=AP_CONF,
             iou=AP_NMS_IOU,
             threads=config.threads,

@@ -49,6 +49,7 @@ class DetectOptions:
     precision: str = ""  # how the model was chosen, e.g. "int8 (VNNI)" (in every manifest line)
     names: tuple[str, ...] | None = None
     imgsz: int | None = None
+    tta: bool = False  # also the mirrored frame, boxes fused (monodist.detector.flip_fused)
     conf: float = 0.25
     iou: float = 0.45
     classes: tuple[str, ...] | None = None
@@ -184,6 +185,7 @@ def _stages(options: DetectOptions) -> tuple:
         options.model,
         names=options.names,
         imgsz=options.imgsz,
+        tta=options.tta,
         conf=options.conf,
         iou=options.iou,
         classes=options.classes,

@@ -53,6 +53,7 @@ from monodist.cli.options import (
     ThreadsOpt,
     TrackFormat,
     TrackOpt,
+    TtaOpt,
     TtcCautionOpt,
     TtcDangerOpt,
     VidStrideOpt,
@@ -136,6 +137,7 @@ def detect(
     precision: PrecisionOpt = Precision.auto,
     names: NamesOpt = None,
     imgsz: ImgszOpt = None,
+    tta: TtaOpt = False,
     conf: ConfOpt = 0.25,
     iou: IouOpt = 0.45,
     classes: ClassesOpt = None,
@@ -221,6 +223,7 @@ def detect(
             classes=split_classes(classes),
             threads=threads,
             device=device_name,
+            tta=tta,
         )
         summary = pipeline.run(
             sources,

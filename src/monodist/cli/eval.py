@@ -34,6 +34,7 @@ from monodist.cli.options import (
     QuietOpt,
     ThreadsOpt,
     TrackOpt,
+    TtaOpt,
     finite,
 )
 from monodist.errors import MonodistError
@@ -140,6 +141,7 @@ def eval_(
             rich_help_panel=MODEL,
         ),
     ] = None,
+    tta: TtaOpt = False,
     threads: ThreadsOpt = None,
     device: DeviceOpt = Device.cpu,
     # Distance
@@ -204,6 +206,7 @@ def eval_(
             distance_model=distance_model,
             conf=conf,
             imgsz=imgsz,
+            tta=tta,
             threads=threads,
             device=device_name,
             track=track,

@@ -197,6 +197,15 @@ ImgszOpt = Annotated[
         rich_help_panel=MODEL,
     ),
 ]
+TtaOpt = Annotated[
+    bool,
+    typer.Option(
+        "--tta",
+        help="Also run the mirrored frame and average the two passes' boxes: twice the model "
+        "time for tighter boxes and better distances (models/README.md).",
+        rich_help_panel=MODEL,
+    ),
+]
 ConfOpt = Annotated[
     float,
     typer.Option(callback=finite, min=0.0, max=1.0, help="Score threshold.", rich_help_panel=MODEL),

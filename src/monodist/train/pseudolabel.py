@@ -5,7 +5,7 @@ labelled KITTI frames (their real labels) and unlabelled driving frames (video c
 labelled by an ensemble of small COCO-trained ONNX teachers (`monodist.train.teachers`). The recipe:
 
 1. each teacher reads each frame at native resolution (overlapping tiles, plus coarser passes);
-2. weighted boxes fusion (`monodist.train.wbf`) merges the teachers within each class group
+2. weighted boxes fusion (`monodist.wbf`) merges the teachers within each class group
    (vehicle, person, two-wheeler); a fused vehicle's class is the score-weighted vote of its
    members (car -> Car, bus/truck -> Truck);
 3. a person standing on a bicycle or motorbike box becomes one Cyclist box (the union);
@@ -64,7 +64,7 @@ from monodist.train.teachers import (
     load_teachers,
     sha256_of,
 )
-from monodist.train.wbf import weighted_boxes_fusion
+from monodist.wbf import weighted_boxes_fusion
 
 FORMAT = "monodist-pseudo-kitti/1"
 PSEUDO_CLASSES: tuple[str, ...] = ("Car", "Truck", "Pedestrian", "Cyclist")

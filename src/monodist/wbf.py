@@ -1,4 +1,4 @@
-"""Weighted boxes fusion (Solovyev et al., 2021) in numpy, for combining teacher detectors.
+"""Weighted boxes fusion (Solovyev et al., 2021) in numpy: teacher ensembles, flip TTA.
 
 NMS keeps one teacher's box and throws the others away; WBF averages the boxes that several
 teachers put on the same object, weighted by their confidence, so the fused box is better than any
