@@ -11,6 +11,7 @@ IDF1 with their own boxes, beside the labelled boxes'. Times are per frame, on t
 
 Usage: python benchmarks/detector_val.py --data /work/cache/detector --teachers ../shared/teachers
            [--model models/default.onnx --model models/default-int8.onnx] [--no-teachers]
+           [--teacher NAME ...] [--scales 1,0.5,0]
            [--ensemble yolox-nano,nanodet-m-416,nanodet-m-320 --ensemble fastestdet,...]
            [--tracking] [--threads 2] [--json OUT.json]
 """
@@ -24,6 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from detector_data import scales  # benchmarks/, beside this script
 
 from monodist.cpu import cpu_features
 from monodist.detections import Detections
@@ -58,8 +60,8 @@ class TeacherRuns:
     """Each teacher once per frame; the ensemble fuses the cached outputs (and is charged the
     teachers' time, as the recipe pays it)."""
 
-    def __init__(self, teachers: list[Teacher]) -> None:
-        self.teachers, self.tiling, self.config = teachers, TilingConfig(), LabelConfig()
+    def __init__(self, teachers: list[Teacher], tiling: TilingConfig) -> None:
+        self.teachers, self.tiling, self.config = teachers, tiling, LabelConfig()
         self.cache: dict[tuple[str, int], Detections] = {}
         self.seconds: dict[str, float] = dict.fromkeys([t.name for t in teachers], 0.0)
 
@@ -116,6 +118,13 @@ def main() -> None:
     parser.add_argument("--model", type=Path, action="append", default=None)
     parser.add_argument("--no-teachers", action="store_true")
     parser.add_argument(
+        "--teacher", action="append", default=None, help="load only these (repeatable)"
+    )
+    parser.add_argument(
+        "--scales", type=scales, default=TilingConfig.scales,
+        help="the teachers' passes (detector_data.py --scales; default: the shipped pool's)",
+    )  # fmt: skip
+    parser.add_argument(
         "--ensemble", action="append", default=None, metavar="A,B,...",
         help="the teachers of one ensemble row (repeatable; default: one row of all teachers)",
     )  # fmt: skip
@@ -141,7 +150,7 @@ def main() -> None:
         model = Timed(OnnxDetector(path, conf=AP_CONF, iou=AP_NMS_IOU, threads=args.threads))
         rows.append(row(path.name, score(val, path.name, model), model.ms))
     if not args.no_teachers:
-        runs = TeacherRuns(load_teachers(args.teachers))
+        runs = TeacherRuns(load_teachers(args.teachers, args.teacher), TilingConfig(args.scales))
         ensembles = [e.split(",") for e in args.ensemble or [",".join(runs.seconds)]]
         unknown = {n for names in ensembles for n in names} - set(runs.seconds)
         if unknown:
