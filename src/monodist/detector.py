@@ -24,6 +24,7 @@ from monodist.metadata import FORMAT, ModelMetadata
 from monodist.postprocess import batched_nms, decode
 from monodist.preprocess import fitted_size, letterbox
 from monodist.runtime import import_onnxruntime
+from monodist.wbf import weighted_boxes_fusion
 
 CUDA = "CUDAExecutionProvider"
 CPU = "CPUExecutionProvider"
@@ -327,7 +328,8 @@ class OnnxDetector:
         tensor, box = letterbox(frame_bgr, self.letterbox_hw or self.imgsz, self.stride)
         xyxy, score, class_id = self._boxes(tensor)  # network pixels
         if self.tta:
-            # the letterbox's padding is centred, so the mirrored tensor is the mirrored frame's
+            # the padding is centred, so the mirrored tensor is the mirrored frame's letterbox
+            # (to a pixel); its boxes are flipped back in the same tensor's pixels, exactly
             mirrored = self._boxes(np.ascontiguousarray(tensor[..., ::-1]))
             fused = flip_fused((xyxy, score, class_id), mirrored, tensor.shape[-1], self.max_det)
             sure = fused[1] >= self.conf  # a box of one pass only has half its score
@@ -372,8 +374,6 @@ def flip_fused(plain: Boxes, mirrored: Boxes, width: int, max_det: int = 300) ->
     so their mean box is tighter: on the validation drives vehicle AP70 0.229 -> 0.272 and Car
     AbsRel on matches 0.111 -> 0.091 (models/README.md).
     """
-    from monodist.wbf import weighted_boxes_fusion
-
     back = mirrored[0].copy()
     back[:, [0, 2]] = width - mirrored[0][:, [2, 0]]
     fused = weighted_boxes_fusion(
