@@ -495,8 +495,9 @@ def test_ctrl_c_on_a_live_stream_finalises_outputs(serve, tmp_path: Path, model:
         proc = subprocess.Popen(
             [sys.executable, "-m", "monodist", "detect", server.url, "--hfov", "60", "--model",
              str(model), "--out", str(out), "--save-video", "--no-frames", "--quiet"],
-            stdout=stdout_file, stderr=stderr_file, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            preexec_fn=_default_sigint,
+            stdout=stdout_file, stderr=stderr_file, preexec_fn=_default_sigint,
+            # on a hang, SIGABRT below makes faulthandler print every thread's stack
+            env={**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONFAULTHANDLER": "1"},
         )  # fmt: skip
         csv_path = out / "detections.csv"
         deadline = time.monotonic() + 60
@@ -508,8 +509,9 @@ def test_ctrl_c_on_a_live_stream_finalises_outputs(serve, tmp_path: Path, model:
         try:
             proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            pytest.fail(f"no exit 60 s after SIGINT; stderr: {log_err.read_text()[-2000:]}")
+            proc.send_signal(signal.SIGABRT)
+            proc.wait(10)
+            pytest.fail(f"no exit 60 s after SIGINT; its threads: {log_err.read_text()[-6000:]}")
     stdout, stderr = log_out.read_text(), log_err.read_text()
     assert proc.returncode == 130, stderr
     assert stdout.startswith("interrupted: ")

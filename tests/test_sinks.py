@@ -236,6 +236,22 @@ def test_ctrl_c_while_the_writer_closes_waits_for_its_jobs(monkeypatch: pytest.M
     assert done == [0, 1, 2, 3] and len(calls) > 1
 
 
+def test_the_writer_thread_survives_a_lost_wakeup() -> None:
+    # What a Ctrl-C inside put()'s Condition.notify() leaves behind: a stale, locked waiter at the
+    # head of the list, which the next notify() releases instead of the sleeping thread's own.
+    done = threading.Event()
+    writer = BackgroundWriter()
+    writer.submit(lambda: None)
+    writer.drain()  # the thread now waits for work
+    stale = threading.Lock()
+    stale.acquire()
+    with writer._queue.mutex:
+        writer._queue.not_empty._waiters.appendleft(stale)  # type: ignore[attr-defined]
+    writer.submit(done.set)
+    assert done.wait(2.0), "the job never ran: the writer thread slept through it"
+    writer.close()
+
+
 # ---------------------------------------------------------------------------------------------
 # Video
 

@@ -16,7 +16,7 @@ import queue
 import threading
 from collections.abc import Callable
 
-from monodist.io.threads import wait_for
+from monodist.io.threads import POLL_S, wait_for
 
 DEPTH = 4  # jobs waiting at most (each holds one annotated frame)
 
@@ -63,7 +63,15 @@ class BackgroundWriter:
 
     def _run(self) -> None:
         while True:
-            job = self._queue.get()
+            # Polled, not a plain get(): a Ctrl-C landing in the loop thread's put(), inside
+            # Condition.notify() after it woke this thread and before it took its waiter off
+            # the list, leaves that waiter there, and the next put() "wakes" it instead of
+            # this thread's new one (a case CPython's gh-92530 fix misses): the thread slept
+            # with `_finish` queued, and the Ctrl-C'd run hung in drain() (tests/test_live.py).
+            try:
+                job = self._queue.get(timeout=POLL_S)
+            except queue.Empty:
+                continue
             try:
                 if job is None:
                     return
