@@ -53,7 +53,7 @@ def box_shape(detector: OnnxDetector, folder: Path) -> str:
             if obj.type not in kitti.VEHICLES or obj.truncated > 0.3 or obj.occluded > 1:
                 continue
             g = np.array(obj.bbox, np.float32)
-            overlap = box_iou(g, boxes) if len(boxes) else np.zeros(0)
+            overlap = box_iou(g, boxes)
             if len(overlap) and overlap.max() >= 0.5:
                 d = boxes[overlap.argmax()]
                 gh, gw = g[3] - g[1], g[2] - g[0]

@@ -206,7 +206,7 @@ def test_learned_session_is_made_once(learned: LearnedDistance) -> None:
 
 
 def test_learned_session_runs_in_the_calling_thread(learned: LearnedDistance) -> None:
-    # no thread pool of its own beside the detector's (monodist.depth.learned._one_thread)
+    # no thread pool of its own beside the detector's (monodist.runtime.session_options)
     options = learned._load().get_session_options()
     assert (options.intra_op_num_threads, options.inter_op_num_threads) == (1, 1)
     assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"

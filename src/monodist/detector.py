@@ -23,7 +23,7 @@ from monodist.errors import MonodistError
 from monodist.metadata import FORMAT, ModelMetadata
 from monodist.postprocess import batched_nms, decode
 from monodist.preprocess import fitted_size, letterbox
-from monodist.runtime import import_onnxruntime
+from monodist.runtime import import_onnxruntime, session_options
 from monodist.wbf import weighted_boxes_fusion
 
 CUDA = "CUDAExecutionProvider"
@@ -115,19 +115,7 @@ def _open_session(model: Path, device: str = "cpu", threads: int | None = None) 
         openvino = for_device(ort, "openvino")
     available = ort.get_available_providers()
     providers, need_cuda = ([], False) if openvino is not None else _providers(device, available)
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.inter_op_num_threads = 1
-    # Worker threads that spin after each run take the core the frame reader (monodist.io.
-    # prefetch) needs: off, detect read a PNG sequence 1.11x faster on 2 cores, the bare model
-    # no slower (docs/performance.md).
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    if threads is not None:
-        if threads < 1:
-            raise MonodistError(f"threads must be at least 1, got {threads}")
-        options.intra_op_num_threads = threads
-    options.log_severity_level = 3  # errors only; what matters is raised below
+    options = session_options(ort, threads)
     if openvino is not None:
         openvino.configure(options, threads)
     try:
@@ -365,8 +353,9 @@ Boxes = tuple[np.ndarray, np.ndarray, np.ndarray]  # (N, 4) xyxy, (N,) score, (N
 TTA_IOU = 0.55  # boxes of the two passes closer than this are one object (WBF's usual value)
 
 
-def flip_fused(plain: Boxes, mirrored: Boxes, width: int, max_det: int = 300) -> Boxes:
-    """The boxes of a frame and of its mirror image (`width` pixels wide) as one list.
+def flip_fused(plain: Boxes, mirrored: Boxes, width: int, max_det: int) -> Boxes:
+    """The boxes of a frame and of its mirror image (`width` pixels wide) as one list, best
+    `max_det` first.
 
     The mirrored pass's boxes are flipped back, then each object's two boxes are averaged,
     weighted by score (weighted boxes fusion, `monodist.wbf`); a box only one pass found keeps

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import os
 from types import ModuleType
+from typing import Any
+
+from monodist.errors import MonodistError
 
 
 def import_onnxruntime() -> ModuleType:
@@ -17,3 +20,24 @@ def import_onnxruntime() -> ModuleType:
     import onnxruntime
 
     return onnxruntime
+
+
+def session_options(ort: ModuleType, threads: int | None = None) -> Any:
+    """The SessionOptions of every monodist session: `threads` intra-op threads (None:
+    onnxruntime's choice, one per core), one inter-op thread, no spinning, errors only.
+
+    Worker threads that spin after each run take the core the frame reader (monodist.io.
+    prefetch) needs: off, detect read a PNG sequence 1.11x faster on 2 cores, the bare model no
+    slower (docs/performance.md).
+    """
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.inter_op_num_threads = 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if threads is not None:
+        if threads < 1:
+            raise MonodistError(f"threads must be at least 1, got {threads}")
+        options.intra_op_num_threads = threads
+    options.log_severity_level = 3  # errors only; what matters is raised by the caller
+    return options

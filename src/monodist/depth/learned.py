@@ -24,7 +24,7 @@ from monodist.depth.interval import IntervalCalibration, gaussian
 from monodist.depth.result import with_depth
 from monodist.detections import Detections
 from monodist.errors import MonodistError
-from monodist.runtime import import_onnxruntime
+from monodist.runtime import import_onnxruntime, session_options
 
 if TYPE_CHECKING:
     from monodist.camera import Intrinsics
@@ -80,9 +80,13 @@ class LearnedDistance:
         if not path.is_file():
             raise MonodistError("distance model not found", path=path)
         ort = import_onnxruntime()
+        # One thread, the calling one: a model of microseconds gains nothing from a pool, and
+        # onnxruntime's default (a thread per core) would sit beside the detector's, in every
+        # batch worker too. (Alternating rounds on 2 cores showed no difference in the noise.)
+        options = session_options(ort, threads=1)
         try:
             session = ort.InferenceSession(
-                str(path), sess_options=_one_thread(ort), providers=list(self.providers)
+                str(path), sess_options=options, providers=list(self.providers)
             )
         except Exception as exc:  # onnxruntime raises its own exception types
             raise MonodistError(f"cannot load distance model: {exc}", path=path) from None
@@ -180,18 +184,3 @@ def configured(camera_height_m: float | None, model_path: Path | None) -> Learne
 def learned(dets: Detections, intrinsics: Intrinsics, frame_wh: tuple[int, int]) -> Detections:
     """DistanceMethod: `default_learned()(dets, intrinsics, frame_wh)`."""
     return default_learned()(dets, intrinsics, frame_wh)
-
-
-def _one_thread(ort: Any) -> Any:
-    """Session options for a model of microseconds: run it in the calling thread.
-
-    onnxruntime's defaults give a session a pool of one thread per core, spinning after each
-    run; beside the detector's session (its own pool, spinning off: monodist.detector) and, in
-    `monodist batch`, one process per worker, that is threads the cores do not have, for a model
-    too small to split. (Paired rounds on 2 cores showed no difference within the noise.)
-    """
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    options.inter_op_num_threads = 1
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return options
