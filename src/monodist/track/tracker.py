@@ -4,7 +4,8 @@ Per frame (Zhang et al., ByteTrack, ECCV 2022):
 
 1. every track's box is predicted one frame ahead (BoxKalman);
 2. high-score boxes (score >= high) are matched to confirmed and lost tracks by IoU of the
-   predicted boxes, optimally (scipy's linear_sum_assignment on 1 - IoU, gated);
+   predicted boxes, optimally (the largest total IoU over pairs above the gate,
+   `monodist.track.assignment`);
 3. the confirmed tracks left over are matched to the low-score boxes (low <= score < high):
    a car half hidden behind another scores low, and this keeps its track alive;
 4. tentative tracks are matched to the high-score boxes left;
@@ -37,6 +38,7 @@ from monodist.ap import box_iou
 from monodist.depth.interval import Z90
 from monodist.detections import Detections
 from monodist.distance import kitti_class
+from monodist.track.assignment import max_iou_matching
 from monodist.track.kalman import MIN_DEPTH_M, BoxKalman, DepthKalman, xyah_to_xyxy
 
 _log = logging.getLogger(__name__)
@@ -217,16 +219,10 @@ class Tracker:
         boxes = xyah_to_xyxy(np.stack([self.tracks[k].mean[:4] for k in track_idx]))
         iou = box_iou(boxes, dets.xyxy[det_idx])  # (T, D)
         same = np.array([self.tracks[k].group for k in track_idx])[:, None] == groups[det_idx]
-        iou = np.where(same, iou, 0.0)
-        # imported here: scipy.optimize takes 0.5-0.8 s to import, which runs that never track
-        # (still images, --no-track) should not pay at start-up
-        from scipy.optimize import linear_sum_assignment
-
-        rows, cols = linear_sum_assignment(1.0 - iou)
-        ok = iou[rows, cols] >= min_iou
-        rows, cols = rows[ok], cols[ok]
+        rows, cols = max_iou_matching(np.where(same, iou, 0.0), min_iou)
         pairs = np.stack([np.array(track_idx)[rows], det_idx[cols]], axis=1).astype(np.int64)
-        left_t = [k for i, k in enumerate(track_idx) if i not in set(rows.tolist())]
+        matched = set(rows.tolist())
+        left_t = [k for i, k in enumerate(track_idx) if i not in matched]
         left_d = np.delete(det_idx, cols)
         return pairs, left_t, left_d
 
