@@ -145,16 +145,18 @@ def main() -> None:
         config = EvalConfig(data=data, model=Path(name), classes=CLASSES, track=True)
         return evaluate(config, detector=run)
 
-    rows = []
-    for path in models:
-        model = Timed(OnnxDetector(path, conf=AP_CONF, iou=AP_NMS_IOU, threads=args.threads))
-        rows.append(row(path.name, score(val, path.name, model), model.ms))
-    if not args.no_teachers:
+    runs = None
+    if not args.no_teachers:  # teachers loaded and --ensemble checked before anything runs
         runs = TeacherRuns(load_teachers(args.teachers, args.teacher), TilingConfig(args.scales))
         ensembles = [e.split(",") for e in args.ensemble or [",".join(runs.seconds)]]
         unknown = {n for names in ensembles for n in names} - set(runs.seconds)
         if unknown:
             parser.error(f"--ensemble: no teacher named {', '.join(sorted(unknown))}")
+    rows = []
+    for path in models:
+        model = Timed(OnnxDetector(path, conf=AP_CONF, iou=AP_NMS_IOU, threads=args.threads))
+        rows.append(row(path.name, score(val, path.name, model), model.ms))
+    if runs is not None:
         for teacher in runs.teachers:
             result = score(val, teacher.name, runs.single(teacher))
             ms = 1000 * runs.seconds[teacher.name] / result.frames

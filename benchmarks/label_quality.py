@@ -55,21 +55,25 @@ def main() -> None:
 
     frames = labelled_frames(args.data / "val/object", need_images=True)
     frames += labelled_frames(args.data / "val/tracking", need_images=True)[:: args.seq_stride]
-    if args.cache is not None and args.cache.exists():
+    cached = args.cache is not None and args.cache.exists()
+    if cached:
         outputs = pickle.loads(args.cache.read_bytes())
         if set(outputs) != {f.key for f in frames}:
             parser.error(f"--cache {args.cache} holds other frames than {args.data}: delete it")
+        known = set(outputs[frames[0].key])
     else:
-        teachers, tiling = load_teachers(args.teachers), TilingConfig()
-        outputs = {}
+        teachers = load_teachers(args.teachers)
+        known = {t.name for t in teachers}
+    unknown = {n for e in args.ensemble for n in e.split(",")} - known
+    if unknown:  # before the teachers' minutes, not after
+        parser.error(f"--ensemble: no teacher named {', '.join(sorted(unknown))}")
+    if not cached:
+        tiling, outputs = TilingConfig(), {}
         for f in frames:
             image = cv2.imread(str(f.image))
             outputs[f.key] = {t.name: t(image, tiling) for t in teachers}
         if args.cache is not None:
             args.cache.write_bytes(pickle.dumps(outputs))
-    unknown = {n for e in args.ensemble for n in e.split(",")} - set(outputs[frames[0].key])
-    if unknown:
-        parser.error(f"--ensemble: no teacher named {', '.join(sorted(unknown))}")
     truths = [vehicle_truth(f.objects)[0] for f in frames]
     n_gt = sum(len(t.xyxy) for t in truths)
     print(f"{len(frames)} validation frames, {n_gt} labelled vehicles\n")

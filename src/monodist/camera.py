@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from monodist.errors import MonodistError
+from monodist.errors import MonodistError, shorten
 
 _log = logging.getLogger(__name__)
 
@@ -215,7 +215,7 @@ def _image_size(size: Iterable[Any]) -> tuple[int, int]:
         except (TypeError, ValueError, OverflowError):
             f = math.nan
         if not (math.isfinite(f) and 1 <= f <= MAX_PIXELS and f == round(f)):
-            shown = ", ".join(_short(str(v)) for v in values)
+            shown = ", ".join(shorten(str(v)) for v in values)
             raise IntrinsicsError(
                 f"image size must be two integers from 1 to {MAX_PIXELS:,}, got ({shown})"
             )
@@ -281,15 +281,9 @@ def _is_number(token: str) -> bool:
     return _NUMBER.fullmatch(token) is not None
 
 
-def _short(text: str, limit: int = 40) -> str:
-    """`text` for a one-line message: control characters escaped, at most `limit` characters."""
-    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text[: limit + 1])
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 def _listing(names: Iterable[Any], limit: int = 8) -> str:
     """The first `limit` names, shortened, for 'the file has: ...' messages."""
-    shown = [_short(str(n), 24) for n in names]
+    shown = [shorten(str(n), 24) for n in names]
     more = f" and {len(shown) - limit} more" if len(shown) > limit else ""
     return ", ".join(shown[:limit]) + more or "nothing"
 
@@ -307,9 +301,9 @@ def _numbers(values: Iterable[Any], what: str, path: Path) -> np.ndarray:
             except OverflowError:  # an integer with hundreds of digits (JSON allows it)
                 f = math.inf
         else:
-            raise MonodistError(f"{what} has a non-numeric value {_short(repr(v))}", path=path)
+            raise MonodistError(f"{what} has a non-numeric value {shorten(repr(v))}", path=path)
         if not math.isfinite(f):
-            raise MonodistError(f"{what} has a non-finite value ({_short(str(v))})", path=path)
+            raise MonodistError(f"{what} has a non-finite value ({shorten(str(v))})", path=path)
         out.append(f)
     return np.array(out, dtype=np.float64)
 
@@ -502,12 +496,12 @@ def _load_json(path: Path, text: str) -> Intrinsics:
         data = json.loads(text, object_pairs_hook=_unique_keys)
     except _DuplicateKey as e:
         raise MonodistError(
-            f"key '{_short(str(e))}' appears twice (which one holds?)", path
+            f"key '{shorten(str(e))}' appears twice (which one holds?)", path
         ) from None
     except json.JSONDecodeError as e:
         raise MonodistError(f"invalid JSON: {e.msg} (line {e.lineno})", path=path) from None
     except (ValueError, RecursionError) as e:  # a 5000-digit number; arrays nested 1000 deep
-        raise MonodistError(f"invalid JSON: {_short(str(e), 80)}", path=path) from None
+        raise MonodistError(f"invalid JSON: {shorten(str(e), 80)}", path=path) from None
     if not isinstance(data, dict):
         raise MonodistError("JSON calibration must be an object", path=path)
     return _from_mapping(path, data)
@@ -551,7 +545,7 @@ def _node_to_python(node: Any, path: Path, depth: int = 0) -> Any:
         names = node.keys()  # a FileNode is not iterable
         for key in names:
             if key in out:
-                raise MonodistError(f"key '{_short(key)}' appears twice (which one holds?)", path)
+                raise MonodistError(f"key '{shorten(key)}' appears twice (which one holds?)", path)
             out[key] = _node_to_python(node.getNode(key), path, depth + 1)
         return out
     if node.isSeq():
@@ -590,7 +584,7 @@ def _matrix_values(value: Any, what: str, path: Path) -> np.ndarray:
             if not all(1 <= n <= 16 and n == round(n) for n in shape):
                 raise MonodistError(
                     f"{what} rows/cols must be integers from 1 to 16, got "
-                    f"{_short(str(rows))}x{_short(str(cols))}",
+                    f"{shorten(str(rows))}x{shorten(str(cols))}",
                     path=path,
                 )
             if round(shape[0]) * round(shape[1]) != values.size:
@@ -639,7 +633,7 @@ def _from_mapping(path: Path, data: Mapping[str, Any]) -> Intrinsics:
     model = data.get("distortion_model")
     if isinstance(model, str) and model and model.lower() not in _PINHOLE_MODELS:
         raise MonodistError(
-            f"distortion_model '{_short(model)}' is not supported: monodist undistorts with "
+            f"distortion_model '{shorten(model)}' is not supported: monodist undistorts with "
             f"OpenCV's pinhole model ({', '.join(_PINHOLE_MODELS)})",
             path=path,
         )

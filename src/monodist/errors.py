@@ -26,6 +26,13 @@ class MonodistError(Exception):
         super().__init__(f"{self.path}: {message}" if self.path else message)
 
 
+def shorten(text: str, limit: int = 40) -> str:
+    """`text` quoted in a one-line message: control characters escaped, at most `limit`
+    characters (a garbled file can hold a megabyte on one line)."""
+    text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text[: limit + 1])
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 class OutputError(MonodistError):
     """Writing an output failed (disk full, no permission, the folder gone).
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from monodist.errors import MonodistError
+from monodist.errors import MonodistError, shorten
 from monodist.io.imageheader import image_size
 
 DEFAULT_CLASSES: tuple[str, ...] = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
@@ -123,7 +123,7 @@ def parse_label_line(line: str, path: str | Path, line_no: int) -> KittiObject:
     ]
     if values[1] != round(values[1]):
         raise MonodistError(
-            f"line {line_no}: field 3 (occluded) must be an integer, got {_short(tokens[2])}",
+            f"line {line_no}: field 3 (occluded) must be an integer, got '{shorten(tokens[2])}'",
             path=path,
         )
     return KittiObject(
@@ -145,20 +145,14 @@ def _label_number(token: str, index: int, path: str | Path, line_no: int) -> flo
     if token.lower().lstrip("+-") in ("nan", "inf", "infinity"):
         raise MonodistError(f"{where} is {token}: labels hold finite numbers", path=path)
     if not _FLOAT.fullmatch(token):
-        raise MonodistError(f"{where} is not a number: {_short(token)}", path=path)
+        raise MonodistError(f"{where} is not a number: '{shorten(token)}'", path=path)
     value = float(token)
     if not abs(value) <= MAX_LABEL_VALUE:
         raise MonodistError(
-            f"{where} is {_short(token)}, beyond +-{MAX_LABEL_VALUE:g}: not a KITTI value",
+            f"{where} is '{shorten(token)}', beyond +-{MAX_LABEL_VALUE:g}: not a KITTI value",
             path=path,
         )
     return value
-
-
-def _short(token: str, limit: int = 30) -> str:
-    """A token for a one-line message: repr-quoted (control characters escaped), shortened."""
-    text = repr(token[: limit + 1])
-    return text if len(token) <= limit else text[:limit] + "...'"
 
 
 def read_labels(path: str | Path) -> list[KittiObject]:
@@ -386,12 +380,12 @@ def _bounded_int(token: str, name: str, lo: int, hi: int, path: Path, line_no: i
     """An integer field of a tracking line, from `lo` to `hi`, or a MonodistError."""
     if not _INT.fullmatch(token):
         raise MonodistError(
-            f"line {line_no}: {name} must be an integer, got {_short(token)}", path=path
+            f"line {line_no}: {name} must be an integer, got '{shorten(token)}'", path=path
         )
     value = int(token) if len(token) <= 20 else None  # int() refuses 4300+ digits anyway
     if value is None or not lo <= value <= hi:
         raise MonodistError(
-            f"line {line_no}: {name} {_short(token)} is outside {lo}..{hi}", path=path
+            f"line {line_no}: {name} '{shorten(token)}' is outside {lo}..{hi}", path=path
         )
     return value
 
