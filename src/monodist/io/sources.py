@@ -396,10 +396,7 @@ class VideoSource(FrameSource):
 def _open_capture(path: Path) -> cv2.VideoCapture:
     import cv2
 
-    # One decoder thread: frames are decoded ahead in a reader thread while the model runs, so
-    # the decode's latency is hidden and only its CPU time counts; FFmpeg's frame threads (one
-    # per core by default) cost 0.3-0.6 ms more CPU a frame and compete with the model's threads
-    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
     if not cap.isOpened():
         cap.release()
         raise MonodistError("cannot open video: not a video, or a damaged one", path=path)
