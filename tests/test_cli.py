@@ -237,6 +237,39 @@ def test_ctrl_c_exits_130_and_keeps_the_csv(
     assert {r["frame"] for r in read_rows(out / "detections.csv")} == {"0"}
 
 
+def test_sigterm_ends_the_run_as_ctrl_c_does(
+    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`kill` (a container stopping, a scheduler's limit) finishes the outputs, as Ctrl-C."""
+    import os
+    import signal
+
+    from monodist.detector import OnnxDetector
+
+    real_call = OnnxDetector.__call__
+    calls = {"n": 0}
+
+    def terminate_second(self, frame):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real_call(self, frame)
+
+    monkeypatch.setattr(OnnxDetector, "__call__", terminate_second)
+    folder = tmp_path / "seq"
+    folder.mkdir()
+    for i in range(3):
+        shutil.copy(KITTI_PNG, folder / f"{i:06d}.png")
+    out = tmp_path / "run"
+    before = signal.getsignal(signal.SIGTERM)
+    result = detect(folder, "-m", model, "--calib", KITTI_CALIB, "--out", out, "--quiet")
+    assert result.exit_code == 130
+    assert result.stdout.startswith("interrupted: 1 frame")
+    assert {r["frame"] for r in read_rows(out / "detections.csv")} == {"0"}
+    assert (out / "events.csv").is_file()  # the tracking outputs are finished too
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is the command's only
+
+
 def test_info(model: Path) -> None:
     result = runner.invoke(app, ["info", str(model)])
     assert result.exit_code == 0, result.output
@@ -355,6 +388,42 @@ def test_train_and_export_errors_are_one_line(tmp_path: Path) -> None:
         app, ["train", "--data", str(empty), "--out", str(tmp_path / "run"), "-q"]
     )
     assert_one_line_error(result)
+
+
+def test_outputs_that_would_replace_a_file_or_cannot_be_written(
+    tmp_path: Path, exported_model: Path
+) -> None:
+    """A file output is never replaced without --overwrite (a re-export once replaced the
+    shipped model), and an impossible path fails before the work, in one line."""
+    pytest.importorskip("torch")
+    target = tmp_path / "model.onnx"
+    shutil.copy(exported_model, target)
+    before = target.read_bytes()
+    export = ["export", "--arch", "cbam-yolov7-tiny", "--no-verify", "-q"]
+    assert_one_line_error(runner.invoke(app, [*export, "-o", str(target)]), "--overwrite")
+    assert target.read_bytes() == before
+    assert runner.invoke(app, [*export, "-o", str(target), "--overwrite"]).exit_code == 0
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    result = runner.invoke(app, [*export, "-o", str(blocker / "x.onnx")])
+    assert_one_line_error(result, "is a file, not a folder")
+
+    data = Path(__file__).parent / "data" / "depth" / "object"
+    distance = ["train-distance", "--data", str(data), "--epochs", "1", "-q", "--out"]
+    assert_one_line_error(runner.invoke(app, [*distance, str(target)]), "--overwrite")
+    assert_one_line_error(runner.invoke(app, [*distance, str(tmp_path / "r.json")]), "card")
+
+    run = ["train", "--data", str(data), "-q"]
+    assert_one_line_error(runner.invoke(app, [*run, "--out", str(blocker)]), "run folder")
+    result = runner.invoke(app, [*run, "--out", str(tmp_path / "run"), "--lr0", "-1"])
+    assert_one_line_error(result, "--lr0")
+    assert not (tmp_path / "run").exists()
+
+
+def test_unbounded_sizes_are_refused() -> None:
+    for flag, value in (("--imgsz", "100000"), ("--threads", "100000")):
+        result = runner.invoke(app, ["detect", str(KITTI_PNG), flag, value])
+        assert result.exit_code == 2 and flag in result.output
 
 
 def test_resume_refuses_options_it_would_ignore(tmp_path: Path) -> None:

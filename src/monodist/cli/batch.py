@@ -22,6 +22,7 @@ from monodist.cli.common import (
 from monodist.cli.options import (
     CAMERA,
     INPUT,
+    MAX_THREADS,
     MODEL,
     OUTPUT,
     CameraHeightOpt,
@@ -104,6 +105,7 @@ def batch(
         int | None,
         typer.Option(
             min=1,
+            max=MAX_THREADS,
             help="Worker processes. Default: one per core.",
             show_default=False,
             rich_help_panel=MODEL,
@@ -113,6 +115,7 @@ def batch(
         int | None,
         typer.Option(
             min=1,
+            max=MAX_THREADS,
             help="onnxruntime threads per worker. Default: cores / workers.",
             show_default=False,
             rich_help_panel=MODEL,

@@ -26,9 +26,11 @@ if TYPE_CHECKING:
 
 @contextlib.contextmanager
 def user_errors(debug: bool) -> Iterator[None]:
-    """Turn a MonodistError into `error: <message>` on stderr and its exit status."""
+    """Turn a MonodistError into `error: <message>` on stderr and its exit status; a SIGTERM
+    (`kill`, a container stopping, a job scheduler's time limit) ends the run as Ctrl-C does."""
     try:
-        yield
+        with _sigterm_as_interrupt():
+            yield
     except MonodistError as e:
         if debug:
             traceback.print_exc()
@@ -37,6 +39,28 @@ def user_errors(debug: bool) -> Iterator[None]:
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         raise typer.Exit(130) from None
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt in the main thread meanwhile: the run stops at the
+    next frame with its outputs finished and says it was interrupted, instead of dying with a
+    CSV cut mid-run and no events file. Outside the main thread signals cannot be handled."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 class _EchoHandler(logging.Handler):
@@ -154,3 +178,18 @@ def require_torch() -> None:
 
     if importlib.util.find_spec("torch") is None:
         raise MonodistError('this command needs PyTorch: pip install "monodist[train]"')
+
+
+def check_output_file(path: Path, overwrite: bool, flag: str = "--overwrite") -> None:
+    """Refuse, before any work is done, a file output that would replace a file (unless
+    `overwrite`) or that cannot be created: a folder in its place or a file among its parents.
+    """
+    if path.is_dir():
+        raise MonodistError("is a folder; name the file to write", path=path)
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise MonodistError(f"cannot write: {parent} is a file, not a folder", path=path)
+    if path.exists() and not overwrite:
+        raise MonodistError(f"exists; pass {flag} to replace it", path=path)

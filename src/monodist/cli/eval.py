@@ -19,6 +19,7 @@ from monodist.cli.common import (
 )
 from monodist.cli.options import (
     INPUT,
+    MAX_IMGSZ,
     MODEL,
     OUTPUT,
     TRACKING,
@@ -137,6 +138,7 @@ def eval_(
         int | None,
         typer.Option(
             min=32,
+            max=MAX_IMGSZ,
             help="Network input size, as for detect. Default: the model's.",
             rich_help_panel=MODEL,
         ),

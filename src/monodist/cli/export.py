@@ -12,9 +12,16 @@ from typing import Annotated
 
 import typer
 
-from monodist.cli.common import cli_logging, require_torch, user_errors, wants_debug
+from monodist.cli.common import (
+    check_output_file,
+    cli_logging,
+    require_torch,
+    user_errors,
+    wants_debug,
+)
 from monodist.cli.options import (
     INPUT,
+    MAX_IMGSZ,
     MODEL,
     OUTPUT,
     Arch,
@@ -57,7 +64,8 @@ def export(
     ] = None,
     names: NamesOpt = None,
     imgsz: Annotated[
-        int, typer.Option(min=32, help="Default input long side.", rich_help_panel=MODEL)
+        int,
+        typer.Option(min=32, max=MAX_IMGSZ, help="Default input long side.", rich_help_panel=MODEL),
     ] = 640,
     opset: Annotated[int, typer.Option(min=11, help="ONNX opset.", rich_help_panel=MODEL)] = 17,
     int8: Annotated[
@@ -93,6 +101,14 @@ def export(
             rich_help_panel=OUTPUT,
         ),
     ] = None,
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            "--overwrite",
+            help="Replace an existing OUT (and its int8 copy).",
+            rich_help_panel=OUTPUT,
+        ),
+    ] = False,
     verify: Annotated[
         bool,
         typer.Option(
@@ -113,7 +129,10 @@ def export(
             out = weights.with_suffix(".onnx")
         require_torch()
         from monodist.detector import read_names_file
-        from monodist.train.export import export_from_checkpoint
+        from monodist.train.export import export_from_checkpoint, int8_path
+
+        for target in (out, int8_path(out)) if int8 else (out,):
+            check_output_file(target, overwrite)
 
         report = export_from_checkpoint(
             weights,

@@ -188,10 +188,15 @@ NamesOpt = Annotated[
         rich_help_panel=MODEL,
     ),
 ]
+# Beyond these a run cannot be meant: a 100000 px input asks for tens of GB before the first
+# frame, and onnxruntime stalls creating 100000 threads.
+MAX_IMGSZ = 8192
+MAX_THREADS = 1024
 ImgszOpt = Annotated[
     int | None,
     typer.Option(
         min=32,
+        max=MAX_IMGSZ,
         help="Network input size: the long side before the frame fills its rectangle (KITTI "
         "at 640 runs at 736x224). Default: the model's (640).",
         rich_help_panel=MODEL,
@@ -235,6 +240,7 @@ ThreadsOpt = Annotated[
     int | None,
     typer.Option(
         min=1,
+        max=MAX_THREADS,
         help="onnxruntime threads. Default: all cores.",
         show_default=False,
         rich_help_panel=MODEL,

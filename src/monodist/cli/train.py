@@ -13,6 +13,7 @@ from typing import Annotated
 import typer
 
 from monodist.cli.common import (
+    check_output_file,
     cli_logging,
     require_torch,
     split_classes,
@@ -21,6 +22,7 @@ from monodist.cli.common import (
 )
 from monodist.cli.options import (
     INPUT,
+    MAX_IMGSZ,
     MODEL,
     OUTPUT,
     Arch,
@@ -138,7 +140,10 @@ def train(
     imgsz: Annotated[
         int | None,
         typer.Option(
-            min=32, help="Input size (x32), as for detect. Default: 640.", rich_help_panel=MODEL
+            min=32,
+            max=MAX_IMGSZ,
+            help="Input size (x32), as for detect. Default: 640.",
+            rich_help_panel=MODEL,
         ),
     ] = None,
     lr0: Annotated[
@@ -197,6 +202,10 @@ def train(
             "paste_positions": paste_positions,
         }
         options = {key: value for key, value in given.items() if value is not None}
+        if out is not None and out.exists() and not out.is_dir():
+            raise MonodistError("is a file; --out names the run folder", path=out)
+        if lr0 is not None and not 0 < lr0 <= 1:
+            raise MonodistError(f"--lr0 must be in (0, 1], got {lr0:g}")
         if resume:
             options = _resume_options(options)
         best = run_training(TrainConfig(data=data, resume=resume, **options), progress=not quiet)
@@ -228,12 +237,22 @@ def train_distance(
             rich_help_panel=OUTPUT,
         ),
     ],
+    overwrite: Annotated[
+        bool,
+        typer.Option(
+            "--overwrite", help="Replace an existing OUT and its card.", rich_help_panel=OUTPUT
+        ),
+    ] = False,
     quiet: QuietOpt = False,
     debug: DebugOpt = False,
 ) -> None:
     """Train the `learned` distance method's box-geometry regressor from KITTI labels alone."""
     debug = wants_debug(ctx, debug)
     with user_errors(debug), cli_logging(debug):
+        if out.suffix == ".json":
+            raise MonodistError("the card is written to OUT.json: name the model .onnx", path=out)
+        for target in (out, out.with_suffix(".json")):
+            check_output_file(target, overwrite)
         require_torch()
         from monodist.train.distance_regressor import RegressorConfig
         from monodist.train.distance_regressor import train_distance as run_training

@@ -461,11 +461,15 @@ def export_from_checkpoint(
     )
     if int8:
         out = Path(output)
-        int8_path = out.with_name(f"{out.stem}-int8{out.suffix or '.onnx'}")
         report = replace(
-            report, int8=quantize_int8(out, int8_path, calib, imgsz, calibration=calibration)
+            report, int8=quantize_int8(out, int8_path(out), calib, imgsz, calibration=calibration)
         )
     return report
+
+
+def int8_path(output: Path) -> Path:
+    """Where `--int8` writes the int8 copy of `output`: STEM-int8.onnx beside it."""
+    return output.with_name(f"{output.stem}-int8{output.suffix or '.onnx'}")
 
 
 def _checkpoint_names(ckpt: dict[str, Any]) -> tuple[str, ...]:
