@@ -249,6 +249,43 @@ def test_wrong_field_count(tmp_path: Path) -> None:
     assert_one_line_error(eval_cli("--data", data, "--gt-boxes"), "000001.txt", "line 1", "fields")
 
 
+@pytest.mark.parametrize(
+    ("line", "fragment"),
+    [
+        (label("car", (10, 10, 50, 40), 20.0), "type 'car' is not a KITTI type"),
+        (label("Car", (50, 10, 10, 40), 20.0), "x2 < x1"),
+    ],
+)
+def test_impossible_labels_are_refused(tmp_path: Path, line: str, fragment: str) -> None:
+    """A lower-case type would be dropped from every count, a reversed box would score as a
+    miss: both are errors naming the file and line, not figures."""
+    data = copy_fixture(tmp_path)
+    path = data / "label_2" / "000001.txt"
+    path.write_text(path.read_text() + line)
+    n = len(path.read_text().splitlines())
+    assert_one_line_error(
+        eval_cli("--data", data, "--gt-boxes"), "000001.txt", f"line {n}", fragment
+    )
+
+
+def test_a_label_of_another_image_size_is_refused(tmp_path: Path) -> None:
+    model = write_fake_model(tmp_path / "fake.onnx")
+    data = synthetic_frame(tmp_path)  # a 640x192 image
+    path = data / "label_2" / "000000.txt"
+    path.write_text(path.read_text() + label("Car", (900, 100, 1000, 150), 20.0))
+    result = eval_cli("--data", data, "--model", model, "-q")  # -q: no progress bar
+    assert_one_line_error(result, "000000.txt", "outside its 640x192 image")
+
+
+def test_an_unwritable_report_fails_before_the_frames_run(tmp_path: Path) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    for flag, target in (("--json", blocker / "e.json"), ("--plots", blocker / "plots")):
+        result = eval_cli("--data", FIXTURE, "--gt-boxes", flag, target)
+        assert_one_line_error(result, "is a file, not a folder")
+        assert "Distance" not in result.stdout  # refused before the evaluation
+
+
 def test_label_without_calib(tmp_path: Path) -> None:
     data = copy_fixture(tmp_path)
     (data / "calib" / "000001.txt").unlink()

@@ -43,7 +43,7 @@ def test_detections_round_trip_through_the_kitti_label_parser(tmp_path: Path) ->
     objects = to_result_objects(dets, cy=10.0)  # the last box's bottom (9) is above cy
     path = tmp_path / "000000.txt"
     kitti.write_labels(path, objects)
-    parsed = kitti.read_labels(path)  # the project's own parser takes every line
+    parsed = kitti.read_labels(path, any_type=True)  # the project's own parser takes every line
     assert [o.type for o in parsed] == ["Car", "Truck", "traffic_light", "Car"]
     assert all(len(line.split()) == 16 for line in path.read_text().splitlines())
     car = parsed[0]

@@ -277,6 +277,13 @@ def _groups(classes: Sequence[str]) -> tuple[str, ...]:
     return (*classes, VEHICLE_GROUP) if has_vehicle else tuple(classes)
 
 
+def _label_file(root: Path, layout: str, key: str) -> Path:
+    """The label file of frame `key` (a tracking sequence's file for "0003/000012")."""
+    if layout == "tracking":
+        return Path(root) / "label_02" / f"{key.split('/')[0]}.txt"
+    return kitti.label_path(root, key)
+
+
 def _frame_size(frame: kitti.LabelledFrame, intrinsics: Intrinsics) -> tuple[int, int]:
     if frame.image is not None:
         return kitti.read_image_size(frame.image)
@@ -432,8 +439,12 @@ def evaluate(
             if preds is not None:
                 dets, wh = preds[frame.key], (0, 0)
             else:
-                image = read_image(frame.image)  # type: ignore[arg-type]
+                assert frame.image is not None  # labelled_frames(need_images=True)
+                image = read_image(frame.image)
                 wh = (image.shape[1], image.shape[0])
+                # a label of another image size would score as misses and false positives
+                label = _label_file(config.data, layout, frame.key)
+                kitti.check_boxes_inside(frame.objects, wh, label, frame.image)
                 dets = detector(image)  # type: ignore[misc]
             all_dets.append(dets)
             all_objects.append(frame.objects)

@@ -30,6 +30,9 @@ from monodist.io.imageheader import image_size
 DEFAULT_CLASSES: tuple[str, ...] = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
 DEFAULT_IGNORE_TYPES: tuple[str, ...] = ("DontCare", "Person_sitting", "Tram", "Misc")
 VEHICLES: tuple[str, ...] = ("Car", "Van", "Truck")  # the `vehicle` group of AP and validation
+KITTI_TYPES: tuple[str, ...] = (
+    "Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare",
+)  # fmt: skip
 IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
 LAYOUT = "KITTI object layout: image_2/<id>.png, label_2/<id>.txt, calib/<id>.txt"
 # KITTI clips boxes to the image (x2 <= width - 1); allow a little slack for rounding and for
@@ -103,12 +106,16 @@ class FrameBoxes:
     ignore_xyxy: np.ndarray
 
 
-def parse_label_line(line: str, path: str | Path, line_no: int) -> KittiObject:
+def parse_label_line(
+    line: str, path: str | Path, line_no: int, any_type: bool = False
+) -> KittiObject:
     """Parse one label line; errors name the file, the line and the field.
 
-    Numbers must be plain decimals within +-MAX_LABEL_VALUE (nan, inf, 1e308 are refused) and
-    `occluded` an integer: a label is ground truth, and a wrong value in it is silently wrong
-    everywhere downstream.
+    Numbers must be plain decimals within +-MAX_LABEL_VALUE (nan, inf, 1e308 are refused),
+    `occluded` an integer, the box's corners in order and the type one of KITTI_TYPES: a label
+    is ground truth, and a wrong value in it is silently wrong everywhere downstream (a 'car'
+    would be dropped from every count). `any_type` takes other types too, for result files,
+    which carry whatever classes the detector has.
     """
     tokens = line.split()
     if len(tokens) not in (15, 16):
@@ -126,6 +133,14 @@ def parse_label_line(line: str, path: str | Path, line_no: int) -> KittiObject:
             f"line {line_no}: field 3 (occluded) must be an integer, got '{shorten(tokens[2])}'",
             path=path,
         )
+    if not any_type and tokens[0] not in KITTI_TYPES:
+        raise MonodistError(
+            f"line {line_no}: type '{shorten(tokens[0])}' is not a KITTI type "
+            f"({', '.join(KITTI_TYPES)})",
+            path=path,
+        )
+    if values[5] < values[3] or values[6] < values[4]:
+        raise MonodistError(f"line {line_no}: box has x2 < x1 or y2 < y1", path=path)
     return KittiObject(
         type=tokens[0],
         truncated=values[0],
@@ -155,12 +170,13 @@ def _label_number(token: str, index: int, path: str | Path, line_no: int) -> flo
     return value
 
 
-def read_labels(path: str | Path) -> list[KittiObject]:
-    """All objects of a KITTI label file (an empty file is a frame without objects)."""
+def read_labels(path: str | Path, any_type: bool = False) -> list[KittiObject]:
+    """All objects of a KITTI label file (an empty file is a frame without objects);
+    `any_type` as in `parse_label_line`."""
     path = Path(path)
     text = _read_label_text(path)
     return [
-        parse_label_line(line, path, line_no)
+        parse_label_line(line, path, line_no, any_type)
         for line_no, line in enumerate(text.splitlines(), start=1)
         if line.strip()
     ]
@@ -282,8 +298,6 @@ def check_boxes_inside(
                 f"outside its {width}x{height} image {Path(image).name}: label and image disagree",
                 path=label,
             )
-        if x2 < x1 or y2 < y1:
-            raise MonodistError(f"object {line_no} ({obj.type}) has x2 < x1 or y2 < y1", path=label)
 
 
 def boxes_from_objects(

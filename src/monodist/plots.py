@@ -20,7 +20,8 @@ from monodist.evaluate import PAPER_BIN_ABS_REL, VEHICLE_GROUP, EvalResult
 BINS = ("0-10", "10-20", "20-40", "40-80", ">20")
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """matplotlib's pyplot on the file-only backend; MonodistError if it is not installed."""
     try:
         import matplotlib
 
@@ -35,7 +36,7 @@ def _pyplot() -> Any:
 
 def write_plots(result: EvalResult, out_dir: Path) -> list[Path]:
     """Write the plots into out_dir (created); returns their paths."""
-    plt = _pyplot()
+    plt = pyplot()
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)

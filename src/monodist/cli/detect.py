@@ -181,7 +181,8 @@ def detect(
     and, with --save-video, OUT/STEM.mp4 (STEM: the source's file or folder name); with
     tracking, OUT/events.csv and OUT/events/ (warning episodes, thumbnails, timelines).
     Exit status: 0 done, 1 some source failed or some frames could not be decoded (each is
-    named; the others are kept), 2 bad input (nothing processed), 130 interrupted (Ctrl-C or SIGTERM).
+    named; the others are kept), 2 bad input (nothing processed), 130 interrupted (Ctrl-C or
+    SIGTERM).
     """
     debug = wants_debug(ctx, debug)
     with user_errors(debug), cli_logging(debug):

@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 
 from monodist.cli.common import (
+    check_output_file,
     cli_logging,
     model_path,
     resolve_device,
@@ -214,15 +215,24 @@ def eval_(
             track=track,
             fps=fps,
         )
+        # the outputs checked before the frames run, and the report printed before they are
+        # written: a path that fails at the end must not cost the evaluation
+        if json_path is not None:
+            check_output_file(json_path, overwrite=True)
+        if plots is not None:
+            from monodist.plots import pyplot
+
+            pyplot()  # matplotlib installed
+            check_output_file(plots / "distance_error.png", overwrite=True)
         result = evaluate(config, progress=None if quiet else _frame_bar)
+        if not quiet:
+            typer.echo(full_report(result))
         if json_path is not None:
             _write_json(json_path, result.to_json())
         if plots is not None:
             from monodist.plots import write_plots
 
             write_plots(result, plots)
-        if not quiet:
-            typer.echo(full_report(result))
 
 
 def _frame_bar(frames: Sequence) -> Iterator:

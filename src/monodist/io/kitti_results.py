@@ -85,7 +85,7 @@ def read_results(path: Path) -> Detections:
     and distance |(x, y, z)| from its locations (NaN where the location is -1000: not given).
     Lines of other types (DontCare, a tool's own classes) are left out; every line needs its
     score."""
-    objects = kitti.read_labels(path)
+    objects = kitti.read_labels(path, any_type=True)  # a detector's own classes
     keep = [o for o in objects if o.type in RESULT_CLASSES]
     for line_no, obj in enumerate(objects, start=1):
         if obj.score is None:
