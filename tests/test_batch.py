@@ -197,6 +197,19 @@ def test_resume_skips_done_inputs_and_redoes_changed_ones(tmp_path: Path, model:
     assert latest["cam_a/seq"]["status"] == "skipped" and latest["cam_a/seq"]["frames"] == 3
 
 
+def test_resume_with_other_settings_is_refused(tmp_path: Path, model: Path) -> None:
+    root = archive(tmp_path / "archive")
+    out = tmp_path / "out"
+    assert batch(root, "--out", out, "--model", model, "--workers", "1", "-q").exit_code == 0
+    before = (out / "manifest.jsonl").read_text()
+    refused = batch(root, "--out", out, "--model", model, "--resume", "--distance", "pinhole")
+    assert refused.exit_code == 2
+    assert "other settings" in refused.stderr and "fused -> pinhole" in refused.stderr
+    assert (out / "manifest.jsonl").read_text() == before  # nothing added or rewritten
+    same = batch(root, "--out", out, "--model", model, "--resume", "--threads", "2", "-q")
+    assert same.exit_code == 0  # threads change the speed, not the outputs
+
+
 # ---------------------------------------------------------------------------------------------
 # crash safety: a real kill -9 and a real Ctrl-C, then --resume, against a clean run
 

@@ -110,7 +110,28 @@ def _entry(item: BatchInput, result: InputResult, options: DetectOptions) -> dic
     entry["model"] = options.model.name
     entry["precision"] = options.precision
     entry["cpu"] = cpu_features().describe()  # so figures can be traced to hardware
+    entry["settings"] = options.settings()
     return entry
+
+
+def _check_same_settings(previous: dict[str, dict], options: DetectOptions, out: Path) -> None:
+    """--resume adds to a run only with its settings: one summary of inputs made with two
+    models or distance methods would be silently mixed. Manifests from before settings were
+    recorded are taken as they are."""
+    now = options.settings()
+    for entry in previous.values():
+        before = entry.get("settings")
+        if not isinstance(before, dict):
+            continue
+        changed = [k for k in sorted(now.keys() | before.keys()) if before.get(k) != now.get(k)]
+        if changed:
+            shown = "; ".join(f"{k}: {before.get(k)} -> {now.get(k)}" for k in changed[:3])
+            more = f" (and {len(changed) - 3} more)" if len(changed) > 3 else ""
+            raise MonodistError(
+                f"--resume with other settings than the run it continues ({shown}{more}): "
+                "give the same options, or another --out",
+                path=out,
+            )
 
 
 def _expected_frames(item: BatchInput, options: DetectOptions) -> int:
@@ -145,6 +166,7 @@ def run_batch(config: BatchConfig) -> BatchSummary:
         raise MonodistError(
             "already holds a batch run (manifest.jsonl); use --resume or another --out", path=out
         )
+    _check_same_settings(previous, config.options, out)
     summary = BatchSummary(found)
     by_rel: dict[str, dict] = {}
     todo: list[BatchInput] = []

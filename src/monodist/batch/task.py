@@ -69,6 +69,21 @@ class DetectOptions:
     tracking: TrackingOptions | None = None
     events: bool = True  # with tracking: OUT/<input>/events.csv and events/ (monodist.io.events)
 
+    def settings(self) -> dict[str, str]:
+        """The options that decide an input's outputs, as text for the manifest: `--resume`
+        refuses to add inputs made otherwise to a run (how many threads did them does not
+        count). A model is known by its name and size, so a retrained best.pt is not taken for
+        the one before."""
+        values = asdict(self)
+        for key in ("threads", "precision"):  # speed only; precision's model is in "model"
+            del values[key]
+        for key in ("model", "distance_model"):
+            path = getattr(self, key)
+            if path is not None:
+                size = path.stat().st_size if path.is_file() else "?"
+                values[key] = f"{printable(path.name)} ({size} bytes)"
+        return {key: str(value) for key, value in values.items()}
+
 
 @dataclass(frozen=True)
 class InputTask:
