@@ -365,6 +365,11 @@ def test_bad_arguments_are_one_line_errors(tmp_path: Path, model: Path) -> None:
         tmp_path / "a", "--out", tmp_path / "o", "--model", model, "--distance-model", bad_model
     )
     assert result.exit_code == 2 and "regressor.onnx" in result.stderr
+    # So do a file that is no detector and a class the model does not have.
+    result = batch(tmp_path / "a", "--out", tmp_path / "o", "--model", bad_model)
+    assert result.exit_code == 2 and "regressor.onnx" in result.stderr
+    result = batch(tmp_path / "a", "--out", tmp_path / "o", "--model", model, "--classes", "boat")
+    assert result.exit_code == 2 and "boat" in result.stderr
     assert not (tmp_path / "o").exists()
 
 

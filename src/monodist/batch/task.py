@@ -190,9 +190,14 @@ class _Partials:
             shutil.rmtree(folder, ignore_errors=True)
 
 
-@functools.lru_cache(maxsize=2)
-def _stages(options: DetectOptions) -> tuple:
-    """(detector, distance method) of a worker process, made once per process and options."""
+def check_options(options: DetectOptions) -> None:
+    """Open the model and distance method once, in the parent: a bad model, --names or
+    --classes is one error before the run, not the same failure in every input."""
+    _make_stages(options)
+
+
+def _make_stages(options: DetectOptions) -> tuple:
+    """(detector, distance method) for `options`."""
     from monodist.detector import OnnxDetector
     from monodist.distance import get_method
 
@@ -209,6 +214,10 @@ def _stages(options: DetectOptions) -> tuple:
     )
     method = get_method(options.distance, options.camera_height_m, options.distance_model)
     return detector, method
+
+
+# made once per worker process and options
+_stages = functools.lru_cache(maxsize=2)(_make_stages)
 
 
 def process_input(

@@ -173,17 +173,13 @@ def batch(
         if not debug:
             quiet_opencv()  # also in the workers, which inherit the environment
         from monodist.batch.runner import BatchConfig, default_workers, run_batch
-        from monodist.batch.task import DetectOptions
+        from monodist.batch.task import DetectOptions, check_options
         from monodist.detector import read_names_file
         from monodist.io.events import resolve_events
 
         if not fps > 0:
             raise MonodistError(f"--fps must be a positive number, got {fps:g}")
         check_distance_model(distance.value, distance_model)
-        if distance_model is not None:  # a bad file fails here, once, not in every worker
-            from monodist.distance import get_method
-
-            get_method(distance.value, camera_height, distance_model)
         tracking = tracking_options(track, lane_half_width, ttc_caution, ttc_danger, min_distance)
         cores = default_workers()
         n_workers = workers or cores
@@ -215,10 +211,11 @@ def batch(
             tracking=tracking,
             events=resolve_events(events, tracking is not None),
         )
+        check_options(options)  # a bad model or distance model fails now, not once per input
         if calib is not None:
             from monodist.camera import load_calib
 
-            load_calib(calib, camera)  # a bad --calib fails now, not once per input
+            load_calib(calib, camera)  # a bad --calib too
         summary = run_batch(
             BatchConfig(
                 root=root,
