@@ -621,3 +621,28 @@ def test_undistort_straight_to_a_smaller_size_matches_undistort_then_resize() ->
     kitti = CalibrationSource.from_options(OBJECT)
     same, kintr = kitti.prepare_frame(frame, Path("000001.png"), size=(640, 360))
     assert same is frame and kintr.image_size == (1280, 720)
+
+
+# ---------------------------------------------------------------------------------------------
+# Intrinsics against the frame they are used with
+
+
+def test_intrinsics_that_cannot_be_the_frames_camera_are_refused(tmp_path: Path) -> None:
+    """A principal point frames away or a 180-degree view gave distances of 1e19 m or 0 m."""
+    far = CalibrationSource.from_options(fx=721.0, cx=609.0, cy=-17285.0)
+    with pytest.raises(MonodistError, match="far outside the 1242x375 frame"):
+        far.for_frame(None, 1242, 375)
+    wide = CalibrationSource.from_options(fx=1.0)
+    with pytest.raises(MonodistError, match="no pinhole camera"):
+        wide.for_frame(None, 1242, 375)
+
+
+def test_intrinsics_of_another_image_size_are_warned_once(caplog: pytest.LogCaptureFixture) -> None:
+    source = CalibrationSource.from_options(OBJECT)  # KITTI's P2, no image size of its own
+    with caplog.at_level(logging.WARNING, logger="monodist.camera"):
+        source.for_frame(None, 1242, 375)  # its own frames: nothing to say
+        assert not caplog.records
+        for _ in range(3):
+            source.for_frame(None, 1280, 720)  # a dashcam video: cy 173 of 720
+    [record] = caplog.records
+    assert "far from the centre of the 1280x720 frame" in record.getMessage()

@@ -270,26 +270,26 @@ def test_ctrl_c_keeps_finished_frames(
     assert not any(t.name == "monodist-prefetch" for t in threading.enumerate())
 
 
-def test_unusual_images_are_processed(
-    tmp_path: Path, detector: OnnxDetector, kitti_calib: CalibrationSource
-) -> None:
+def test_unusual_images_are_processed(tmp_path: Path, detector: OnnxDetector) -> None:
     bgr = small_frame()
     grey = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
     images = {
         "grey.png": grey,
         "rgba.png": cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA),
         "deep.png": bgr.astype(np.uint16) * 257,
-        "dot.png": np.full((1, 1, 3), 99, np.uint8),
+        "dot.png": np.full((2, 2, 3), 99, np.uint8),  # a 1x1 frame has no focal length >= 1 px
     }
     for name, image in images.items():
         cv2.imwrite(str(tmp_path / name), image)
     specs = [tmp_path / name for name in images]
-    summary = run(specs, detector, kitti_calib, get_method("pinhole"), sinks(tmp_path / "run"))
+    # intrinsics that scale with each frame (KITTI's would put a 1x1 frame's centre 600 px off)
+    calib = CalibrationSource.from_options(hfov=60.0)
+    summary = run(specs, detector, calib, get_method("pinhole"), sinks(tmp_path / "run"))
     assert summary.exit_code == 0 and summary.frames == 4
     rows = read_rows(tmp_path / "run" / "detections.csv")
     assert {Path(r["source"]).name for r in rows} == set(images)
     dot = [r for r in rows if r["source"].endswith("dot.png")]
-    assert all(0 <= float(r["x1"]) <= float(r["x2"]) <= 1 for r in dot)
+    assert all(0 <= float(r["x1"]) <= float(r["x2"]) <= 2 for r in dot)
 
 
 def test_unique_stem() -> None:

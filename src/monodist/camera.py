@@ -45,6 +45,12 @@ MAX_DIST_COEFF = 1e6  # bound on |coefficient|; real lenses stay within about +-
 # --hfov: a pinhole image cannot hold 180 degrees (fx -> 0 there); fisheye views need a fisheye
 # calibration, which monodist does not model. 1 degree already gives fx > 1e5 px on a 4K frame.
 HFOV_RANGE_DEG = (1.0, 170.0)
+# A principal point more than this fraction of the frame from its centre is worth a warning:
+# KITTI's sits within 2 %; a calibration of another image size or crop is usually far off.
+MAX_CENTRE_OFFSET = 0.25
+# The horizontal view a frame's fx may give it: wider than --hfov takes (a scaled calibration
+# rounds), but no pinhole lens reaches 180 degrees (fx -> 0) or a fraction of a degree.
+FRAME_HFOV_DEG = (0.5, 175.0)
 
 
 class IntrinsicsError(MonodistError, ValueError):
@@ -785,10 +791,49 @@ class CalibrationSource:
         size = _image_size((width, height))
         intr = self._resolve(image_path, *size)
         if intr.image_size is None:
-            return replace(intr, image_size=size)
-        if intr.image_size != size:
-            self._warn_aspect(intr.source, intr.image_size, size)
-        return intr.scaled_to(*size)
+            intr = replace(intr, image_size=size)
+        else:
+            if intr.image_size != size:
+                self._warn_aspect(intr.source, intr.image_size, size)
+            intr = intr.scaled_to(*size)
+        self._check_fits(intr, size)
+        return intr
+
+    def _check_fits(self, intr: Intrinsics, size: tuple[int, int]) -> None:
+        """Refuse intrinsics that cannot belong to this frame, warn (once) of doubtful ones.
+
+        Every distance is f * H / h or comes from rays through (cx, cy): a principal point
+        frames away from the frame (cy = -17285 on a 375 px frame) or a field of view no
+        pinhole lens has (fx = 1 px: 180 degrees) gave distances of 1e19 m or 0 m, not an error.
+        A principal point outside the frame or far from its centre is usually a calibration of
+        another image size or crop (KITTI's P2 on a 1280x720 video, or on a quarter-size copy
+        of a KITTI frame): distances follow it, so it is said.
+        """
+        width, height = size
+        hfov = math.degrees(2 * math.atan(width / (2 * intr.fx)))
+        where = f"{intr.source}: " if intr.source else ""
+        if not (-width <= intr.cx <= 2 * width and -height <= intr.cy <= 2 * height):
+            raise MonodistError(
+                f"{where}principal point ({intr.cx:.1f}, {intr.cy:.1f}) lies far outside the "
+                f"{width}x{height} frame: intrinsics of another camera or image size"
+            )
+        if not FRAME_HFOV_DEG[0] <= hfov <= FRAME_HFOV_DEG[1]:
+            raise MonodistError(
+                f"{where}fx {intr.fx:g} gives the {width} px wide frame a {hfov:.2f} degree "
+                f"view: no pinhole camera has that; intrinsics of another image size?"
+            )
+        off_x, off_y = abs(intr.cx / width - 0.5), abs(intr.cy / height - 0.5)
+        if max(off_x, off_y) > MAX_CENTRE_OFFSET and (intr.source, size) not in self._warned:
+            self._warned.add((intr.source, size))
+            _log.warning(
+                "%sprincipal point (%.0f, %.0f) is far from the centre of the %dx%d frame: "
+                "are these intrinsics for this camera and image size? Distances depend on it",
+                where,
+                intr.cx,
+                intr.cy,
+                width,
+                height,
+            )
 
     def prepare_frame(
         self, frame: np.ndarray, image_path: Path | None = None, size: tuple[int, int] | None = None

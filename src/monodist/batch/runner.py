@@ -114,12 +114,13 @@ def _entry(item: BatchInput, result: InputResult, options: DetectOptions) -> dic
     return entry
 
 
-def _check_same_settings(previous: dict[str, dict], options: DetectOptions, out: Path) -> None:
-    """--resume adds to a run only with its settings: one summary of inputs made with two
-    models or distance methods would be silently mixed. Manifests from before settings were
-    recorded are taken as they are."""
+def _check_same_settings(kept: list[dict], options: DetectOptions, out: Path) -> None:
+    """--resume keeps the inputs it skips only if they were made with its settings: one summary
+    of inputs made with two models or distance methods would be silently mixed (inputs that
+    are redone anyway may differ). Manifests from before settings were recorded are taken as
+    they are."""
     now = options.settings()
-    for entry in previous.values():
+    for entry in kept:
         before = entry.get("settings")
         if not isinstance(before, dict):
             continue
@@ -166,19 +167,19 @@ def run_batch(config: BatchConfig) -> BatchSummary:
         raise MonodistError(
             "already holds a batch run (manifest.jsonl); use --resume or another --out", path=out
         )
-    _check_same_settings(previous, config.options, out)
     summary = BatchSummary(found)
     by_rel: dict[str, dict] = {}
     todo: list[BatchInput] = []
+    for item in found.inputs:
+        prev = previous.get(printable(item.rel))
+        if prev is not None and prev["status"] in COMPLETE and _unchanged(prev, item):
+            by_rel[item.rel] = {**prev, "status": "skipped"}
+        else:
+            todo.append(item)
+    _check_same_settings(list(by_rel.values()), config.options, out)
     with ManifestWriter(out) as manifest:
-        for item in found.inputs:
-            prev = previous.get(printable(item.rel))
-            if prev is not None and prev["status"] in COMPLETE and _unchanged(prev, item):
-                entry = {**prev, "status": "skipped"}
-                manifest.append(entry)
-                by_rel[item.rel] = entry
-            else:
-                todo.append(item)
+        for entry in by_rel.values():
+            manifest.append(entry)
         items = {item.rel: item for item in todo}
         tasks = [_task(item, out) for item in todo]
         bar = _Bar(todo, config) if config.progress else None
