@@ -119,7 +119,9 @@ def test_several_sources_one_bad(tmp_path: Path, model: Path) -> None:
     bad = tmp_path / "bad.mp4"
     bad.write_text("plain text, not a video")
     out = tmp_path / "run"
-    result = detect(KITTI_PNG, bad, KITTI_PNG, "-m", model, "--calib", KITTI_CALIB, "--out", out)
+    again = tmp_path / "again.png"
+    shutil.copy(KITTI_PNG, again)
+    result = detect(KITTI_PNG, bad, again, "-m", model, "--calib", KITTI_CALIB, "--out", out)
     assert result.exit_code == 1, result.output
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and "bad.mp4" in errors[0]
@@ -412,12 +414,21 @@ def test_outputs_that_would_replace_a_file_or_cannot_be_written(
     distance = ["train-distance", "--data", str(data), "--epochs", "1", "-q", "--out"]
     assert_one_line_error(runner.invoke(app, [*distance, str(target)]), "--overwrite")
     assert_one_line_error(runner.invoke(app, [*distance, str(tmp_path / "r.json")]), "card")
+    twice = ["train-distance", "--data", str(data), "--data", str(data), "--out", "r.onnx"]
+    assert_one_line_error(runner.invoke(app, twice), "twice")
 
     run = ["train", "--data", str(data), "-q"]
     assert_one_line_error(runner.invoke(app, [*run, "--out", str(blocker)]), "run folder")
     result = runner.invoke(app, [*run, "--out", str(tmp_path / "run"), "--lr0", "-1"])
     assert_one_line_error(result, "--lr0")
     assert not (tmp_path / "run").exists()
+
+
+def test_a_source_given_twice_is_refused() -> None:
+    other = KITTI_PNG.parent / ".." / KITTI_PNG.parent.name / KITTI_PNG.name
+    for second in (KITTI_PNG, other):
+        result = runner.invoke(app, ["detect", str(KITTI_PNG), str(second)])
+        assert_one_line_error(result, "given twice")
 
 
 def test_unbounded_sizes_are_refused() -> None:

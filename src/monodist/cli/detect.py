@@ -197,6 +197,7 @@ def detect(
 
         if not fps > 0:
             raise MonodistError(f"--fps must be a positive number, got {fps:g}")
+        _check_unique(sources)
         calibration = CalibrationSource.from_options(calib, camera, fx, fy, cx, cy, hfov)
         check_distance_model(distance.value, distance_model)
         method = get_method(distance.value, camera_height, distance_model)
@@ -264,3 +265,15 @@ def _events_note(sink: EventSink | None) -> str:
     if sink is None or not sink.tracked:
         return ""
     return f"; {sink.events} event{'s' * (sink.events != 1)}"
+
+
+def _check_unique(sources: list[str]) -> None:
+    """A source given twice would write each of its rows twice, indistinguishable in the CSV."""
+    seen: dict[str, str] = {}
+    for source in sources:
+        path = Path(source)
+        key = str(path.resolve()) if path.exists() else source
+        if key in seen:
+            shown = "" if seen[key] == source else f" (as {seen[key]})"
+            raise MonodistError(f"given twice{shown}: name each source once", path=source)
+        seen[key] = source

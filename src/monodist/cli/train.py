@@ -249,6 +249,10 @@ def train_distance(
     """Train the `learned` distance method's box-geometry regressor from KITTI labels alone."""
     debug = wants_debug(ctx, debug)
     with user_errors(debug), cli_logging(debug):
+        folders = [folder.resolve() for folder in data]
+        twice = next((d for d, r in zip(data, folders, strict=True) if folders.count(r) > 1), None)
+        if twice is not None:  # its boxes would count twice in training and calibration
+            raise MonodistError("--data names this folder twice", path=twice)
         if out.suffix == ".json":
             raise MonodistError("the card is written to OUT.json: name the model .onnx", path=out)
         for target in (out, out.with_suffix(".json")):
