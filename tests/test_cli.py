@@ -119,7 +119,8 @@ def test_several_sources_one_bad(tmp_path: Path, model: Path) -> None:
     bad = tmp_path / "bad.mp4"
     bad.write_text("plain text, not a video")
     out = tmp_path / "run"
-    again = tmp_path / "again.png"
+    again = tmp_path / "b" / KITTI_PNG.name  # another file of the same name: its own stem
+    again.parent.mkdir()
     shutil.copy(KITTI_PNG, again)
     result = detect(KITTI_PNG, bad, again, "-m", model, "--calib", KITTI_CALIB, "--out", out)
     assert result.exit_code == 1, result.output
