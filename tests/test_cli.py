@@ -425,6 +425,13 @@ def test_outputs_that_would_replace_a_file_or_cannot_be_written(
     assert not (tmp_path / "run").exists()
 
 
+def test_training_classes_without_a_labelled_box_are_refused(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    data = Path(__file__).parent / "data" / "kitti_train"
+    args = ["train", "--data", str(data), "--out", str(tmp_path / "run"), "--classes", "boat"]
+    assert_one_line_error(runner.invoke(app, [*args, "-q"]), "no labelled box of boat")
+
+
 def test_a_source_given_twice_is_refused() -> None:
     other = KITTI_PNG.parent / ".." / KITTI_PNG.parent.name / KITTI_PNG.name
     for second in (KITTI_PNG, other):

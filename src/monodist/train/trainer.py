@@ -175,6 +175,12 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
     model = model.to(device, memory_format=torch.channels_last)
 
     train_set, val_set = make_datasets(config, train_ids, val_ids, int(model.strides.max()))
+    if not any(len(frame.boxes.xyxy) for frame in train_set.frames):
+        raise MonodistError(
+            f"no labelled box of {', '.join(names)} in the training frames: nothing to learn "
+            "(check --classes against the label types)",
+            path=config.data,
+        )
 
     # Batches come from one input rectangle each (KITTI 736x224, 16:9 672x384, ...); workers
     # persist so that each keeps its decoded-image cache across epochs.
