@@ -209,6 +209,16 @@ def test_truncated_png(tmp_path: Path) -> None:
     assert "truncated" in str(_error(path))
 
 
+def test_truncated_jpeg(tmp_path: Path) -> None:
+    _, data = cv2.imencode(".jpg", cv2.imread(str(KITTI_PNG)))
+    path = tmp_path / "cut.jpg"
+    path.write_bytes(data.tobytes()[:-2])  # only the end marker missing
+    if cv2.imdecode(np.frombuffer(path.read_bytes(), np.uint8), cv2.IMREAD_COLOR) is None:
+        assert "JPEG file is truncated" in str(_error(path))  # OpenCV 5: nothing decodes
+    else:
+        assert read_image(path).shape == (375, 1242, 3)  # kept, with a warning
+
+
 def test_text_named_mp4(tmp_path: Path) -> None:
     path = tmp_path / "notes.mp4"
     path.write_text("this is not a video\n" * 50)

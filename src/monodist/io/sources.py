@@ -139,10 +139,13 @@ def read_image(path: Path, max_pixels: int | None = MAX_PIXELS) -> np.ndarray:
     head = data[:8].tobytes()
     if head.startswith(b"\x89PNG") and b"IEND" not in data[-64:].tobytes():
         raise MonodistError("PNG file is truncated (no IEND chunk)", path=path)
+    cut_jpeg = head.startswith(b"\xff\xd8") and b"\xff\xd9" not in data[-1024:].tobytes()
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None or image.size == 0:
+        if cut_jpeg:  # OpenCV 5 decodes no part of a cut JPEG (4.x decoded what it had)
+            raise MonodistError("JPEG file is truncated (no end marker)", path=path)
         raise MonodistError("not an image, or a damaged one (cannot be decoded)", path=path)
-    if head.startswith(b"\xff\xd8") and b"\xff\xd9" not in data[-1024:].tobytes():
+    if cut_jpeg:
         _log.warning("%s: JPEG has no end marker; it may be truncated", path)
     return to_bgr8(image)
 
