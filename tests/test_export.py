@@ -177,9 +177,13 @@ def test_bad_checkpoints_raise_monodist_error(tmp_path: Path) -> None:
 
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a zip archive, not a pickle")
-    with pytest.raises(MonodistError, match="weights-only torch checkpoint") as err:
+    with pytest.raises(MonodistError, match="not a torch checkpoint") as err:
         export_from_checkpoint(corrupt, None, out)
     assert err.value.path == str(corrupt)
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(b"PK\x03\x04" + b"\x00" * 60)  # a zip header, then nothing
+    with pytest.raises(MonodistError, match="weights-only torch checkpoint"):
+        export_from_checkpoint(cut, None, out)
 
     other = tmp_path / "tiny.pt"
     _save_checkpoint(other, "yolov7-tiny", 2, names=["a", "b"])

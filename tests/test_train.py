@@ -295,7 +295,7 @@ def test_init_copies_matching_tensors(tmp_path: Path) -> None:
     assert f"{matched}/{total} tensors matched" in (tmp_path / "run" / "train.log").read_text()
 
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(MonodistError, match=r"junk\.pt: cannot read"):
+    with pytest.raises(MonodistError, match=r"junk\.pt: not a torch checkpoint"):
         train(small_config(tmp_path / "run2", init=tmp_path / "junk.pt"), progress=False)
 
 

@@ -122,7 +122,8 @@ def discover(root: Path, calib: Path | None = None) -> Discovery:
     """
     root = Path(root)
     if not root.is_dir():
-        raise MonodistError("archive folder not found", path=root)
+        what = "is a file, not an archive folder" if root.exists() else "archive folder not found"
+        raise MonodistError(what, path=root)
     found = Discovery()
     first_link: Path | None = None
     stack = [root]  # depth first, in name order; the inputs are sorted at the end anyway

@@ -66,6 +66,10 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise MonodistError("checkpoint not found", path=path)
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if not (magic.startswith(b"PK\x03\x04") or magic.startswith(b"\x80")):  # zip or pickle
+        raise MonodistError("not a torch checkpoint (neither a zip nor a pickle file)", path=path)
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # unpickling errors come in many types; all mean the same here
