@@ -35,8 +35,9 @@ from monodist.train.export import (
 )
 
 TRAINING_DATA = (
-    "12 labelled KITTI object frames (11 raw drives) + 1,351 frames pseudo-labelled by a "
-    "4-teacher COCO ensemble (monodist.train.pseudolabel; benchmarks/detector_data.py); "
+    "12 labelled KITTI object frames (11 raw drives) + 1,363 frames pseudo-labelled by a "
+    "COCO teacher ensemble (YOLOX-nano, NanoDet-m 416 and 320; monodist.train.pseudolabel; "
+    "benchmarks/detector_data.py), fine-tuned from the previous default (4-teacher labels); "
     "validated on 5 other KITTI drives; non-commercial (KITTI CC BY-NC-SA 3.0 and others); "
     "see models/README.md"
 )
