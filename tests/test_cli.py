@@ -4,10 +4,13 @@ errors, --save-video, and that the detect path never imports torch."""
 from __future__ import annotations
 
 import csv
+import os
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -214,51 +217,32 @@ def test_debug_shows_the_traceback_before_or_after_the_command(tmp_path: Path) -
         assert result.stderr.strip().splitlines()[-1].startswith("error: ")
 
 
-def test_ctrl_c_exits_130_and_keeps_the_csv(
-    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch
+def _raise_interrupt() -> None:
+    raise KeyboardInterrupt
+
+
+def _send_sigterm() -> None:
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+@pytest.mark.parametrize("stop", [_raise_interrupt, _send_sigterm], ids=["ctrl-c", "sigterm"])
+def test_an_interrupted_run_exits_130_and_keeps_its_outputs(
+    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch, stop: Callable[[], None]
 ) -> None:
+    """Ctrl-C, and a `kill` (a container stopping, a scheduler's limit) as Ctrl-C: the finished
+    frames stay in the CSV and the tracking outputs are written."""
     from monodist.detector import OnnxDetector
 
     real_call = OnnxDetector.__call__
     calls = {"n": 0}
 
-    def interrupt_second(self, frame):
+    def stop_at_second(self, frame):
         calls["n"] += 1
         if calls["n"] == 2:
-            raise KeyboardInterrupt
+            stop()
         return real_call(self, frame)
 
-    monkeypatch.setattr(OnnxDetector, "__call__", interrupt_second)
-    folder = tmp_path / "seq"
-    folder.mkdir()
-    for i in range(3):
-        shutil.copy(KITTI_PNG, folder / f"{i:06d}.png")
-    out = tmp_path / "run"
-    result = detect(folder, "-m", model, "--calib", KITTI_CALIB, "--out", out, "--quiet")
-    assert result.exit_code == 130
-    assert result.stdout.startswith("interrupted: 1 frame, 2 boxes")
-    assert {r["frame"] for r in read_rows(out / "detections.csv")} == {"0"}
-
-
-def test_sigterm_ends_the_run_as_ctrl_c_does(
-    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """`kill` (a container stopping, a scheduler's limit) finishes the outputs, as Ctrl-C."""
-    import os
-    import signal
-
-    from monodist.detector import OnnxDetector
-
-    real_call = OnnxDetector.__call__
-    calls = {"n": 0}
-
-    def terminate_second(self, frame):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            os.kill(os.getpid(), signal.SIGTERM)
-        return real_call(self, frame)
-
-    monkeypatch.setattr(OnnxDetector, "__call__", terminate_second)
+    monkeypatch.setattr(OnnxDetector, "__call__", stop_at_second)
     folder = tmp_path / "seq"
     folder.mkdir()
     for i in range(3):
@@ -267,9 +251,9 @@ def test_sigterm_ends_the_run_as_ctrl_c_does(
     before = signal.getsignal(signal.SIGTERM)
     result = detect(folder, "-m", model, "--calib", KITTI_CALIB, "--out", out, "--quiet")
     assert result.exit_code == 130
-    assert result.stdout.startswith("interrupted: 1 frame")
+    assert result.stdout.startswith("interrupted: 1 frame, 2 boxes")
     assert {r["frame"] for r in read_rows(out / "detections.csv")} == {"0"}
-    assert (out / "events.csv").is_file()  # the tracking outputs are finished too
+    assert (out / "events.csv").is_file()
     assert signal.getsignal(signal.SIGTERM) is before  # the handler is the command's only
 
 
