@@ -423,6 +423,13 @@ def test_a_source_given_twice_is_refused() -> None:
         assert_one_line_error(result, "given twice")
 
 
+def test_an_output_folder_that_is_a_file_is_refused(tmp_path: Path) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    result = runner.invoke(app, ["detect", str(KITTI_PNG), "--out", str(blocker), "--hfov", "60"])
+    assert_one_line_error(result, "is a file; --out names the output folder")
+
+
 def test_unbounded_sizes_are_refused() -> None:
     for flag, value in (("--imgsz", "100000"), ("--threads", "100000")):
         result = runner.invoke(app, ["detect", str(KITTI_PNG), flag, value])

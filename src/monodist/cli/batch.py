@@ -9,6 +9,7 @@ import typer
 
 from monodist.cli.common import (
     check_distance_model,
+    check_output_folder,
     cli_logging,
     max_pixels,
     model_path,
@@ -180,6 +181,7 @@ def batch(
         if not fps > 0:
             raise MonodistError(f"--fps must be a positive number, got {fps:g}")
         check_distance_model(distance.value, distance_model)
+        check_output_folder(out)
         tracking = tracking_options(track, lane_half_width, ttc_caution, ttc_danger, min_distance)
         cores = default_workers()
         n_workers = workers or cores

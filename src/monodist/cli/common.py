@@ -186,10 +186,22 @@ def check_output_file(path: Path, overwrite: bool, flag: str = "--overwrite") ->
     """
     if path.is_dir():
         raise MonodistError("is a folder; name the file to write", path=path)
+    _check_parents(path)
+    if path.exists() and not overwrite:
+        raise MonodistError(f"exists; pass {flag} to replace it", path=path)
+
+
+def check_output_folder(path: Path) -> None:
+    """An output folder (--out of detect and batch) may not be a file or lie under one."""
+    if path.exists() and not path.is_dir():
+        raise MonodistError("is a file; --out names the output folder", path=path)
+    _check_parents(path)
+
+
+def _check_parents(path: Path) -> None:
+    """The nearest existing folder above `path` must be a folder, not a file."""
     parent = path.parent
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent
     if not parent.is_dir():
         raise MonodistError(f"cannot write: {parent} is a file, not a folder", path=path)
-    if path.exists() and not overwrite:
-        raise MonodistError(f"exists; pass {flag} to replace it", path=path)

@@ -9,6 +9,7 @@ import typer
 
 from monodist.cli.common import (
     check_distance_model,
+    check_output_folder,
     cli_logging,
     max_pixels,
     model_path,
@@ -198,6 +199,7 @@ def detect(
         if not fps > 0:
             raise MonodistError(f"--fps must be a positive number, got {fps:g}")
         _check_unique(sources)
+        check_output_folder(out)
         calibration = CalibrationSource.from_options(calib, camera, fx, fy, cx, cy, hfov)
         check_distance_model(distance.value, distance_model)
         method = get_method(distance.value, camera_height, distance_model)
