@@ -29,6 +29,7 @@ from monodist.evaluate import EvalConfig, evaluate
 from monodist.metadata import write_props
 from monodist.train.checkpoint import read_checkpoint, save_checkpoint
 from monodist.train.export import (
+    CALIBRATIONS,
     _calibration_images,
     export_from_checkpoint,
     quantize_int8,
@@ -69,20 +70,23 @@ def main() -> None:
     parser.add_argument("--calib-images", type=Path, required=True)
     parser.add_argument("--val", type=Path, action="append", required=True)
     parser.add_argument("--models", type=Path, default=Path("models"))
+    parser.add_argument(
+        "--calibration", choices=CALIBRATIONS, default="entropy",
+        help="activation ranges of the int8 copy (int8_layouts.py compares them)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--no-bias-correction", dest="bias_correction", action="store_false",
+        help="leave the int8 copy's biases as quantised",
+    )  # fmt: skip
     args = parser.parse_args()
+    quantize = {"calibration": args.calibration, "bias_correction": args.bias_correction}
     fp32, int8 = args.models / "default.onnx", args.models / "default-int8.onnx"
-    if args.int8_only:
-        q = quantize_int8(fp32, int8, _calibration_images(args.calib_images))
-    else:
-        report = export_from_checkpoint(
-            args.weights, None, fp32, int8=True,
-            calib_images=args.calib_images, training_data=TRAINING_DATA,
-        )  # fmt: skip
+    if not args.int8_only:
+        report = export_from_checkpoint(args.weights, None, fp32, training_data=TRAINING_DATA)
         worst = max(p.max_rel_diff for p in report.parity)
         print(f"{report.path}: {report.file_bytes:,} bytes, max relative difference to PyTorch "
               f"{worst:.1e}")  # fmt: skip
-        assert report.int8 is not None
-        q = report.int8
+    q = quantize_int8(fp32, int8, _calibration_images(args.calib_images), **quantize)
     print(f"{q.path}: {q.int8_ms:.1f} ms vs {q.fp32_ms:.1f} ms fp32 at {q.timing_hw}, "
           f"{q.num_calib_images} calibration images")  # fmt: skip
     loss = int8_loss(fp32, int8, args.val)

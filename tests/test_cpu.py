@@ -92,23 +92,27 @@ def test_detect_reports_the_precision_it_ran(tmp_path: Path) -> None:
         assert any(r["class"] == "Car" for r in csv.DictReader(f))
 
 
-@pytest.mark.parametrize(
-    ("cpuinfo", "label", "model"),
-    [(ZEN4, "int8 (VNNI)", "default-int8.onnx"), (SKYLAKE, "fp32 (no VNNI)", "default.onnx")],
-)
-def test_auto_runs_the_shipped_int8_copy_on_vnni_cpus(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, cpuinfo: str, label: str, model: str
+@pytest.mark.parametrize("cpuinfo", [ZEN4, SKYLAKE], ids=["vnni", "no-vnni"])
+def test_auto_runs_the_shipped_int8_copy_only_where_it_is_fast_and_accurate(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, cpuinfo: str
 ) -> None:
-    """The shipped int8 copy is within tolerance of fp32, so without flags a VNNI CPU runs it
-    and a CPU without VNNI runs fp32; --precision fp32 is one flag away on both."""
+    """Without flags a VNNI CPU runs the int8 copy if its recorded loss is within tolerance
+    (today's copy loses more: fp32, saying why), a CPU without VNNI runs fp32; --precision fp32
+    is one flag away on both."""
     import monodist.cpu
+    from monodist.detector import default_model_path, int8_loss_of
 
-    monkeypatch.setattr(monodist.cpu, "cpu_features", lambda: CpuFeatures.from_cpuinfo(cpuinfo))
+    cpu = CpuFeatures.from_cpuinfo(cpuinfo)
+    monkeypatch.setattr(monodist.cpu, "cpu_features", lambda: cpu)
+    expected = choose_precision("auto", cpu, int8_loss_of(default_model_path("int8")))
+    model = "default-int8.onnx" if expected.precision == "int8" else "default.onnx"
     image = EXAMPLES / "image_2" / "000008.png"
     args = [str(image), "--calib", str(EXAMPLES / "calib" / "000008.txt"), "--no-frames"]
     auto = CliRunner().invoke(app, ["detect", *args, "--out", str(tmp_path / "a")])
     assert auto.exit_code == 0, auto.output
-    assert f"model {model}, {label}" in auto.output
+    assert f"model {model}, {expected.label()}" in auto.output
+    if cpu.vnni and expected.precision == "fp32":
+        assert "int8 loses" in expected.label()
     fp32 = CliRunner().invoke(
         app, ["detect", *args, "--out", str(tmp_path / "b"), "--precision", "fp32"]
     )

@@ -360,8 +360,8 @@ def flip_fused(plain: Boxes, mirrored: Boxes, width: int, max_det: int) -> Boxes
     The mirrored pass's boxes are flipped back, then each object's two boxes are averaged,
     weighted by score (weighted boxes fusion, `monodist.wbf`); a box only one pass found keeps
     half its score. The network's errors on an image and on its mirror are partly independent,
-    so their mean box is tighter: on the validation drives vehicle AP70 0.229 -> 0.272 and Car
-    AbsRel on matches 0.111 -> 0.091 (models/README.md).
+    so their mean box is tighter: on the validation drives Car AbsRel on matches 0.107 -> 0.101
+    and sequence 0002 vehicle AP50 0.539 -> 0.568 with the shipped model (models/README.md).
     """
     back = mirrored[0].copy()
     back[:, [0, 2]] = width - mirrored[0][:, [2, 0]]

@@ -56,7 +56,8 @@ def letterbox_shape(frame_hw: tuple[int, int], imgsz: int, stride: int = 32) -> 
     Why fill: rounding the short side up leaves rows of padding the network computes on for
     nothing (31 of KITTI's 224 rows at a 640 long side). Widening the rectangle instead shows the
     frame 15 % larger for 13-17 % more time: 1242x375 -> (224, 736), where 640 gave vehicle AP50 /
-    AP70 0.526 / 0.191 and 736 gives 0.590 / 0.229 on the validation drives (models/README.md);
+    AP70 0.526 / 0.191 and 736 gave 0.590 / 0.229 on the validation drives, same weights
+    (models/README.md);
     1280x720 -> (384, 672); a square or 4:3 frame fills its rectangle already.
     """
     h, w = frame_hw
