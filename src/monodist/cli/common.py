@@ -180,7 +180,7 @@ def require_torch() -> None:
         raise MonodistError('this command needs PyTorch: pip install "monodist[train]"')
 
 
-def check_output_file(path: Path, overwrite: bool, flag: str = "--overwrite") -> None:
+def check_output_file(path: Path, overwrite: bool) -> None:
     """Refuse, before any work is done, a file output that would replace a file (unless
     `overwrite`) or that cannot be created: a folder in its place or a file among its parents.
     """
@@ -188,13 +188,13 @@ def check_output_file(path: Path, overwrite: bool, flag: str = "--overwrite") ->
         raise MonodistError("is a folder; name the file to write", path=path)
     _check_parents(path)
     if path.exists() and not overwrite:
-        raise MonodistError(f"exists; pass {flag} to replace it", path=path)
+        raise MonodistError("exists; pass --overwrite to replace it", path=path)
 
 
-def check_output_folder(path: Path) -> None:
-    """An output folder (--out of detect and batch) may not be a file or lie under one."""
+def check_output_folder(path: Path, what: str = "--out names the output folder") -> None:
+    """An output folder may not be a file or lie under one; `what` says what it is for."""
     if path.exists() and not path.is_dir():
-        raise MonodistError("is a file; --out names the output folder", path=path)
+        raise MonodistError(f"is a file; {what}", path=path)
     _check_parents(path)
 
 

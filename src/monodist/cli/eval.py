@@ -11,6 +11,7 @@ import typer
 
 from monodist.cli.common import (
     check_output_file,
+    check_output_folder,
     cli_logging,
     model_path,
     resolve_device,
@@ -223,7 +224,7 @@ def eval_(
             from monodist.plots import pyplot
 
             pyplot()  # matplotlib installed
-            check_output_file(plots / "distance_error.png", overwrite=True)
+            check_output_folder(plots, "--plots names the folder of the plots")
         result = evaluate(config, progress=None if quiet else _frame_bar)
         if not quiet:
             typer.echo(full_report(result))

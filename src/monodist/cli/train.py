@@ -14,6 +14,7 @@ import typer
 
 from monodist.cli.common import (
     check_output_file,
+    check_output_folder,
     cli_logging,
     require_torch,
     split_classes,
@@ -202,8 +203,8 @@ def train(
             "paste_positions": paste_positions,
         }
         options = {key: value for key, value in given.items() if value is not None}
-        if out is not None and out.exists() and not out.is_dir():
-            raise MonodistError("is a file; --out names the run folder", path=out)
+        if out is not None:
+            check_output_folder(out, "--out names the run folder")
         if lr0 is not None and not 0 < lr0 <= 1:
             raise MonodistError(f"--lr0 must be in (0, 1], got {lr0:g}")
         if resume:
