@@ -205,8 +205,6 @@ def train(
         options = {key: value for key, value in given.items() if value is not None}
         if out is not None:
             check_output_folder(out, "--out names the run folder")
-        if lr0 is not None and not 0 < lr0 <= 1:
-            raise MonodistError(f"--lr0 must be in (0, 1], got {lr0:g}")
         if resume:
             options = _resume_options(options)
         best = run_training(TrainConfig(data=data, resume=resume, **options), progress=not quiet)

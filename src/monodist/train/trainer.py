@@ -457,6 +457,8 @@ def _check(config: TrainConfig) -> TrainConfig:
             raise MonodistError(f"{name} must be at least 1, got {value}")
     if config.imgsz % 32:
         raise MonodistError(f"imgsz {config.imgsz} is not a multiple of 32")
+    if not 0 < config.lr0 <= 1:  # torch refuses a negative rate only at the optimiser
+        raise MonodistError(f"learning rate lr0 (--lr0) must be in (0, 1], got {config.lr0:g}")
     return replace(
         config,
         data=Path(config.data),
