@@ -37,6 +37,20 @@ def one_torch_thread() -> Iterator[None]:
 
 
 @pytest.fixture(scope="session")
+def openvino_unavailable() -> Exception | None:
+    """Why the real OpenVINO plugin cannot run here (not installed, or no device: its releases
+    serve Intel CPUs only), or None where it can: its tests run on it or check the error."""
+    from monodist import openvino
+    from monodist.runtime import import_onnxruntime
+
+    try:
+        openvino.load(import_onnxruntime())
+    except openvino.OpenVinoUnavailable as exc:
+        return exc
+    return None
+
+
+@pytest.fixture(scope="session")
 def random_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A randomly initialised cbam-yolov7-tiny (5 KITTI classes) exported by `monodist export`'s
     library function: the real graph `detect` runs, with weights that find nothing meaningful."""

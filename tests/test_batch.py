@@ -593,17 +593,15 @@ def test_calibration_lookup_survives_a_folder_that_cannot_be_searched(
     assert item.calib == root.resolve() / "calib.txt"
 
 
-def test_batch_runs_on_the_openvino_plugin_or_says_how_to_install_it(
-    tmp_path: Path, model: Path
+def test_batch_runs_on_the_openvino_plugin_or_says_why_not(
+    tmp_path: Path, model: Path, openvino_unavailable: Exception | None
 ) -> None:
     root = tmp_path / "root"
     image_folder(root / "seq", 2)
     shutil.copy(KITTI_CALIB, root / "calib.txt")
-    try:
-        import onnxruntime_ep_openvino  # noqa: F401
-    except ImportError:
+    if openvino_unavailable is not None:  # not installed, or a CPU the plugin does not serve
         result = batch(root, "--out", tmp_path / "out", "--model", model, "--device", "openvino")
-        assert result.exit_code == 2 and "monodist[openvino]" in result.output
+        assert result.exit_code == 2 and str(openvino_unavailable) in result.output
         return
     out = tmp_path / "out"
     args = ("--model", model, "--workers", "1", "-q")

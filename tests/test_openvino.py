@@ -51,9 +51,28 @@ def test_a_broken_plugin(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCapt
     monkeypatch.setattr(openvino, "load", broken(installed=True))
     with pytest.raises(MonodistError, match="cannot load: test"):
         openvino.for_device(import_onnxruntime(), "openvino")
+    openvino._notice_once.cache_clear()
     with caplog.at_level(logging.WARNING):
         assert openvino.for_device(import_onnxruntime(), "auto") is None
-    assert "cannot load: test; --device auto uses the CPU provider" in caplog.text
+        assert openvino.for_device(import_onnxruntime(), "auto") is None  # asked again
+    assert caplog.text.count("cannot load: test; --device auto uses the CPU provider") == 1
+
+
+def test_a_cpu_the_plugin_does_not_serve_is_named() -> None:
+    class Device:
+        def __init__(self, type_: str, vendor: str) -> None:
+            self.type, self.vendor = f"OrtHardwareDeviceType.{type_}", vendor
+
+    class Ort:
+        def __init__(self, vendor: str) -> None:
+            self.vendor = vendor
+
+        def get_ep_devices(self):
+            return [type("EpDevice", (), {"device": Device("CPU", self.vendor)})()]
+
+    reason = openvino._no_device_reason(Ort("AMD"))
+    assert reason == "the OpenVINO plugin lists no device for this AMD CPU (it skips non-Intel)"
+    assert openvino._no_device_reason(Ort("Intel")) == "the OpenVINO plugin found no CPU device"
 
 
 def test_auto_takes_openvino_only_where_it_runs_bf16(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -107,8 +126,18 @@ def detect_rows(tmp_path: Path, device: str) -> tuple[list[dict[str, str]], str]
         return list(csv.DictReader(f)), result.output
 
 
-def test_detect_on_the_openvino_plugin_finds_the_cpu_providers_boxes(tmp_path: Path) -> None:
-    pytest.importorskip("onnxruntime_ep_openvino")
+def test_detect_on_the_openvino_plugin_finds_the_cpu_providers_boxes(
+    tmp_path: Path, openvino_unavailable: Exception | None
+) -> None:
+    if openvino_unavailable is not None:  # e.g. an AMD CPU: one line saying so, exit 2
+        result = CliRunner().invoke(
+            app, ["detect", str(KITTI / "image_2"), "--calib", str(KITTI / "calib"), "--out",
+                  str(tmp_path / "out"), "--device", "openvino"],
+        )  # fmt: skip
+        assert result.exit_code == 2
+        (line,) = result.output.strip().splitlines()
+        assert line.endswith(f"--device openvino: {openvino_unavailable}")
+        return
     cpu, _ = detect_rows(tmp_path, "cpu")
     ov, output = detect_rows(tmp_path, "openvino")
     assert "OpenVINO" in output  # the summary names what ran the model

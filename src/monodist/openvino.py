@@ -93,6 +93,21 @@ def _register(ort: ModuleType, library: str) -> None:
     ort.register_execution_provider_library(EP_NAME, library)
 
 
+def _is_cpu(ep_device: Any) -> bool:
+    return str(ep_device.device.type).rsplit(".", 1)[-1] == "CPU"
+
+
+def _no_device_reason(ort: ModuleType) -> str:
+    """Why the plugin offers no CPU device. Its 1.8 factory skips hardware of non-Intel vendors:
+    on an AMD CPU that onnxruntime reports as vendor 0x1022 it registers, then lists nothing
+    (microsoft/onnxruntime pull request 31981 lifts that filter). Say so, not leave a guess."""
+    vendors = {str(d.device.vendor) for d in ort.get_ep_devices() if _is_cpu(d)}
+    others = sorted(v for v in vendors if v and "intel" not in v.lower())
+    if others:
+        return f"the OpenVINO plugin lists no device for this {others[0]} CPU (it skips non-Intel)"
+    return "the OpenVINO plugin found no CPU device"
+
+
 @functools.cache
 def load(ort: ModuleType) -> OpenVinoCpu:
     """Register the plugin with onnxruntime (once per process) and find its CPU device."""
@@ -110,12 +125,18 @@ def load(ort: ModuleType) -> OpenVinoCpu:
     except Exception as exc:  # onnxruntime raises its own types, the plugin FileNotFoundError
         reason = f"the OpenVINO plugin cannot load: {exc}"
         raise OpenVinoUnavailable(reason, installed=True) from None
-    cpus = [d for d in devices if str(d.device.type).rsplit(".", 1)[-1] == "CPU"]
+    cpus = [d for d in devices if _is_cpu(d)]
     if not cpus:
-        raise OpenVinoUnavailable("the OpenVINO plugin found no CPU device", installed=True)
+        raise OpenVinoUnavailable(_no_device_reason(ort), installed=True)
     meta = dict(cpus[0].ep_metadata)
     capabilities = frozenset(meta.get("OPTIMIZATION_CAPABILITIES", "").split())
     return OpenVinoCpu(tuple(cpus[:1]), meta.get("FULL_DEVICE_NAME", "CPU"), capabilities)
+
+
+@functools.cache
+def _notice_once(message: str) -> None:
+    """A command asks for its device more than once (options check, then each session)."""
+    _log.warning(message)
 
 
 def for_device(ort: ModuleType, device: str) -> OpenVinoCpu | None:
@@ -132,7 +153,7 @@ def for_device(ort: ModuleType, device: str) -> OpenVinoCpu | None:
         if device == "openvino":
             raise MonodistError(f"--device openvino: {exc}", exit_code=2) from None
         if exc.installed:
-            _log.warning("%s; --device auto uses the CPU provider", exc)
+            _notice_once(f"{exc}; --device auto uses the CPU provider")
         return None
     if device == "auto" and not found.bf16:
         return None  # fp32 under OpenVINO: no faster than the CPU provider (module docstring)
