@@ -272,6 +272,39 @@ def test_info_missing_model(tmp_path: Path) -> None:
 # Real processes: the console entry point, and no torch on the detect path.
 
 
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["detect", "x.png", "--threads", "0"], "'--threads'"),
+        (["detect", "x.png", "--bogus"], "--bogus"),
+        (["bogus"], "'bogus'"),
+        (["info"], "'model'"),
+    ],
+)
+def test_option_errors_are_one_line_pointing_at_help(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import monodist.cli
+
+    with pytest.raises(SystemExit) as end:
+        monodist.cli.main(argv)
+    assert end.value.code == 2
+    out, err = capsys.readouterr()
+    (line,) = err.strip().splitlines()  # no usage block, no boxed panel
+    assert line.startswith("error: ") and message in line
+    command = "monodist" if argv == ["bogus"] else f"monodist {argv[0]}"
+    assert line.endswith(f"(see '{command} --help')") and out == ""
+
+
+def test_a_command_that_runs_exits_0_through_main(
+    model: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import monodist.cli
+
+    monodist.cli.main(["info", str(model)])  # returns: the console script exits 0
+    assert "file" in capsys.readouterr().out
+
+
 def test_python_dash_m(tmp_path: Path, model: Path) -> None:
     out = tmp_path / "run"
     proc = subprocess.run(

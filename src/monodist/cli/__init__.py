@@ -13,7 +13,9 @@ Tracking, Output), and the helpers they share live in `common`.
 
 Errors caused by input are `MonodistError`s: printed as one line `error: <message>` on stderr,
 exit status 2, no traceback unless `--debug` (given before the command, `monodist --debug
-detect ...`, or after it, `monodist detect ... --debug`).
+detect ...`, or after it, `monodist detect ... --debug`). Option errors that typer finds while
+parsing (a value out of range, an unknown option) get the same one line, pointing at --help,
+instead of typer's boxed panel.
 
 Importing this package is cheap and never imports torch: the library modules a command needs are
 imported inside it, and the torch commands (train, export) import `monodist.train` only when
@@ -26,6 +28,11 @@ import sys
 from collections.abc import Sequence
 
 import typer
+
+try:  # typer 0.2x carries its own copy of click; older releases use click itself
+    from typer._click import exceptions as _click
+except ImportError:  # pragma: no cover - depends on the installed typer
+    from click import exceptions as _click
 
 # The command modules, not their functions: `from monodist.cli.detect import detect` here would
 # hide the module monodist.cli.detect behind the function of the same name.
@@ -87,7 +94,23 @@ app.command()(export.export)
 def main(argv: Sequence[str] | None = None) -> None:
     """Console-script entry point (`monodist`, `python -m monodist`)."""
     try:
-        app(args=None if argv is None else list(argv), prog_name="monodist")
+        code = app(
+            args=None if argv is None else list(argv), prog_name="monodist", standalone_mode=False
+        )
+    except getattr(_click, "NoArgsIsHelpError", ()):  # `monodist` alone: the help is printed
+        sys.exit(2)
+    except _click.UsageError as e:
+        where = e.ctx.command_path if e.ctx is not None else "monodist"
+        print(f"error: {e.format_message()} (see '{where} --help')", file=sys.stderr)
+        sys.exit(e.exit_code)
+    except _click.ClickException as e:
+        print(f"error: {e.format_message()}", file=sys.stderr)
+        sys.exit(e.exit_code)
+    except _click.Abort:  # Ctrl-C while the options were parsed, before a command ran
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
     except MonodistError as e:  # raised outside a command body (should not happen)
         print(f"error: {e}", file=sys.stderr)
         sys.exit(e.exit_code)
+    if isinstance(code, int) and code != 0:  # typer.Exit(n) returns n without standalone mode
+        sys.exit(code)
