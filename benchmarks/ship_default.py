@@ -1,8 +1,9 @@
 """Ship a trained detector as the default: ONNX, its int8 copy and a fine-tunable checkpoint.
 
 Writes into models/ (replacing what is there): `default.onnx` (fp32, verified against
-PyTorch), `default-int8.onnx` (static int8, 7-bit weights, entropy ranges from CALIB:
-training-pool frames, never validation frames; bias-corrected) and `default.pt` (the EMA
+PyTorch), `default-int8.onnx` (static int8, 7-bit weights, percentile ranges from CALIB:
+training-pool frames, never validation frames; the layout measured best for the shipped model,
+models/README.md) and `default.pt` (the EMA
 weights in fp16 with the model and training config, no optimizer state: what `monodist train
 --init default` starts from).
 Then scores both ONNX files on each --val folder (by-drive validation frames) and writes the
@@ -71,12 +72,12 @@ def main() -> None:
     parser.add_argument("--val", type=Path, action="append", required=True)
     parser.add_argument("--models", type=Path, default=Path("models"))
     parser.add_argument(
-        "--calibration", choices=CALIBRATIONS, default="entropy",
+        "--calibration", choices=CALIBRATIONS, default="percentile",
         help="activation ranges of the int8 copy (int8_layouts.py compares them)",
     )  # fmt: skip
     parser.add_argument(
-        "--no-bias-correction", dest="bias_correction", action="store_false",
-        help="leave the int8 copy's biases as quantised",
+        "--bias-correction", action="store_true",
+        help="correct the int8 copy's biases for the mean shift quantisation causes",
     )  # fmt: skip
     args = parser.parse_args()
     quantize = {"calibration": args.calibration, "bias_correction": args.bias_correction}
