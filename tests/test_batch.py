@@ -395,6 +395,27 @@ def test_ray_engine_equals_the_local_engine(tmp_path: Path, model: Path) -> None
     }
 
 
+def test_ray_that_cannot_start_is_one_line(
+    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ray = pytest.importorskip("ray")
+
+    def init(**kwargs: object) -> None:  # what an overloaded machine's raylet gives
+        raise ray.exceptions.RaySystemError("The current node timed out during startup.\nmore")
+
+    monkeypatch.setattr(ray, "init", init)
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    out = tmp_path / "out"
+    args = ("--out", out, "--engine", "ray", "--model", model, "-q")
+    result = batch(archive(tmp_path / "archive"), *args)
+    assert result.exit_code == 2, result.output
+    assert result.output.strip().splitlines() == [
+        "error: --engine ray: could not start a local Ray instance: "
+        "System error: The current node timed out during startup."
+    ]
+    assert not read_manifest(out)  # nothing recorded as done
+
+
 def test_summary_counts_warning_onsets_and_the_lowest_ttc() -> None:
     from monodist.batch.task import _Stats
     from monodist.detections import Detections

@@ -120,7 +120,14 @@ def run_ray(
     started = not ray.is_initialized()
     if started:
         local = {"num_cpus": workers * options.threads} if address is None else {}
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, **local)
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, **local)
+        except Exception as error:  # Ray's own types: a raylet that timed out, no cluster there
+            ray.shutdown()  # whatever half-started
+            where = "start a local Ray instance" if address is None else f"join Ray at {address}"
+            reason = str(error).strip().splitlines()[0] if str(error).strip() else ""
+            reason = reason or type(error).__name__
+            raise MonodistError(f"--engine ray: could not {where}: {reason}") from None
     pending: dict[Any, InputTask] = {}
     try:
         remote = ray.remote(num_cpus=options.threads, max_retries=0)(_ray_task)
