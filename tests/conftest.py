@@ -38,8 +38,8 @@ def one_torch_thread() -> Iterator[None]:
 
 @pytest.fixture(scope="session")
 def openvino_unavailable() -> Exception | None:
-    """Why the real OpenVINO plugin cannot run here (not installed, or no device: its releases
-    serve Intel CPUs only), or None where it can: its tests run on it or check the error."""
+    """Why the real OpenVINO plugin cannot run here (not installed, or no device: it skips
+    non-Intel CPUs), or None where it can: its tests run on it or check the error."""
     from monodist import openvino
     from monodist.runtime import import_onnxruntime
 

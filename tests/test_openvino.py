@@ -8,6 +8,7 @@ import json
 import logging
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -59,20 +60,13 @@ def test_a_broken_plugin(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCapt
 
 
 def test_a_cpu_the_plugin_does_not_serve_is_named() -> None:
-    class Device:
-        def __init__(self, type_: str, vendor: str) -> None:
-            self.type, self.vendor = f"OrtHardwareDeviceType.{type_}", vendor
+    def ort_on(vendor: str) -> SimpleNamespace:
+        device = SimpleNamespace(type="OrtHardwareDeviceType.CPU", vendor=vendor)
+        return SimpleNamespace(get_ep_devices=lambda: [SimpleNamespace(device=device)])
 
-    class Ort:
-        def __init__(self, vendor: str) -> None:
-            self.vendor = vendor
-
-        def get_ep_devices(self):
-            return [type("EpDevice", (), {"device": Device("CPU", self.vendor)})()]
-
-    reason = openvino._no_device_reason(Ort("AMD"))
+    reason = openvino._no_device_reason(ort_on("AMD"))
     assert reason == "the OpenVINO plugin lists no device for this AMD CPU (it skips non-Intel)"
-    assert openvino._no_device_reason(Ort("Intel")) == "the OpenVINO plugin found no CPU device"
+    assert openvino._no_device_reason(ort_on("Intel")) == "the OpenVINO plugin found no CPU device"
 
 
 def test_auto_takes_openvino_only_where_it_runs_bf16(monkeypatch: pytest.MonkeyPatch) -> None:
