@@ -19,7 +19,7 @@ import numpy as np
 
 from monodist.depth.interval import box_noise
 from monodist.detections import Detections
-from monodist.errors import MonodistError
+from monodist.errors import MonodistError, first_line
 from monodist.metadata import FORMAT, ModelMetadata
 from monodist.postprocess import batched_nms, decode
 from monodist.preprocess import fitted_size, letterbox
@@ -123,8 +123,8 @@ def _open_session(model: Path, device: str = "cpu", threads: int | None = None) 
             str(model), sess_options=options, providers=providers or None
         )
     except Exception as exc:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail...)
-        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise MonodistError(f"cannot load as an ONNX model: {first_line}", path=model) from None
+        reason = first_line(exc)
+        raise MonodistError(f"cannot load as an ONNX model: {reason}", path=model) from None
     if openvino is not None and session.get_providers()[0] != EP_NAME:
         raise MonodistError(
             f"the OpenVINO provider did not take the model (session runs on "

@@ -33,6 +33,14 @@ def shorten(text: str, limit: int = 40) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+def first_line(error: BaseException) -> str:
+    """An exception's message cut to its first line, or its type's name when it has none:
+    library errors (onnxruntime, torch, Ray) carry pages of context after the line that says
+    what went wrong."""
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
 class OutputError(MonodistError):
     """Writing an output failed (disk full, no permission, the folder gone).
 

@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from monodist.batch.task import DetectOptions, InputResult, InputTask, process_input
-from monodist.errors import MonodistError
+from monodist.errors import MonodistError, first_line
 
 # (event, input, frames): ("start", rel, 0) when a worker takes an input, ("frames", rel, n)
 Progress = Callable[[str, str, int], None]
@@ -125,9 +125,7 @@ def run_ray(
         except Exception as error:  # Ray's own types: a raylet that timed out, no cluster there
             ray.shutdown()  # whatever half-started
             where = "start a local Ray instance" if address is None else f"join Ray at {address}"
-            reason = str(error).strip().splitlines()[0] if str(error).strip() else ""
-            reason = reason or type(error).__name__
-            raise MonodistError(f"--engine ray: could not {where}: {reason}") from None
+            raise MonodistError(f"--engine ray: could not {where}: {first_line(error)}") from None
     pending: dict[Any, InputTask] = {}
     try:
         remote = ray.remote(num_cpus=options.threads, max_retries=0)(_ray_task)

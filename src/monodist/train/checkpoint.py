@@ -22,7 +22,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from monodist.errors import MonodistError
+from monodist.errors import MonodistError, first_line
 
 REQUIRED_KEYS = ("state_dict", "config", "names", "epoch")
 
@@ -73,7 +73,7 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # unpickling errors come in many types; all mean the same here
-        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        first = first_line(error)
         raise MonodistError(
             f"cannot read as a weights-only torch checkpoint (a pickled model, e.g. an original "
             f"YOLOv7 .pt, must be converted to a state dict first): {first[:200]}",
