@@ -60,13 +60,14 @@ def test_a_broken_plugin(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCapt
 
 
 def test_a_cpu_the_plugin_does_not_serve_is_named() -> None:
-    def ort_on(vendor: str) -> SimpleNamespace:
-        device = SimpleNamespace(type="OrtHardwareDeviceType.CPU", vendor=vendor)
-        return SimpleNamespace(get_ep_devices=lambda: [SimpleNamespace(device=device)])
+    def cpu_of(vendor: str) -> list[SimpleNamespace]:  # onnxruntime's devices on that CPU
+        return [
+            SimpleNamespace(device=SimpleNamespace(type="OrtHardwareDeviceType.CPU", vendor=vendor))
+        ]
 
-    reason = openvino._no_device_reason(ort_on("AMD"))
+    reason = openvino._no_device_reason(cpu_of("AMD"))
     assert reason == "the OpenVINO plugin lists no device for this AMD CPU (it skips non-Intel)"
-    assert openvino._no_device_reason(ort_on("Intel")) == "the OpenVINO plugin found no CPU device"
+    assert openvino._no_device_reason(cpu_of("Intel")) == "the OpenVINO plugin found no CPU device"
 
 
 def test_auto_takes_openvino_only_where_it_runs_bf16(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -123,8 +123,9 @@ def _open_session(model: Path, device: str = "cpu", threads: int | None = None) 
             str(model), sess_options=options, providers=providers or None
         )
     except Exception as exc:  # onnxruntime raises its own pybind types (InvalidProtobuf, Fail...)
-        reason = first_line(exc)
-        raise MonodistError(f"cannot load as an ONNX model: {reason}", path=model) from None
+        raise MonodistError(
+            f"cannot load as an ONNX model: {first_line(exc)}", path=model
+        ) from None
     if openvino is not None and session.get_providers()[0] != EP_NAME:
         raise MonodistError(
             f"the OpenVINO provider did not take the model (session runs on "

@@ -20,6 +20,7 @@ import functools
 import json
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -97,11 +98,11 @@ def _is_cpu(ep_device: Any) -> bool:
     return str(ep_device.device.type).rsplit(".", 1)[-1] == "CPU"
 
 
-def _no_device_reason(ort: ModuleType) -> str:
+def _no_device_reason(ep_devices: Sequence[Any]) -> str:
     """Why the plugin offers no CPU device. Its 1.8 factory skips hardware of non-Intel vendors:
     on an AMD CPU that onnxruntime reports as vendor 0x1022 it registers, then lists nothing
     (microsoft/onnxruntime pull request 31981 lifts that filter). Say so, not leave a guess."""
-    vendors = {str(d.device.vendor) for d in ort.get_ep_devices() if _is_cpu(d)}
+    vendors = {str(d.device.vendor) for d in ep_devices if _is_cpu(d)}
     others = sorted(v for v in vendors if v and "intel" not in v.lower())
     if others:
         return f"the OpenVINO plugin lists no device for this {others[0]} CPU (it skips non-Intel)"
@@ -121,13 +122,13 @@ def load(ort: ModuleType) -> OpenVinoCpu:
         raise OpenVinoUnavailable(reason, installed=True)
     try:
         _register(ort, plugin.get_library_path())
-        devices = [d for d in ort.get_ep_devices() if d.ep_name == EP_NAME]
+        every = ort.get_ep_devices()  # all providers' devices: the CPU's vendor is among them
     except Exception as exc:  # onnxruntime raises its own types, the plugin FileNotFoundError
         reason = f"the OpenVINO plugin cannot load: {exc}"
         raise OpenVinoUnavailable(reason, installed=True) from None
-    cpus = [d for d in devices if _is_cpu(d)]
+    cpus = [d for d in every if d.ep_name == EP_NAME and _is_cpu(d)]
     if not cpus:
-        raise OpenVinoUnavailable(_no_device_reason(ort), installed=True)
+        raise OpenVinoUnavailable(_no_device_reason(every), installed=True)
     meta = dict(cpus[0].ep_metadata)
     capabilities = frozenset(meta.get("OPTIMIZATION_CAPABILITIES", "").split())
     return OpenVinoCpu(tuple(cpus[:1]), meta.get("FULL_DEVICE_NAME", "CPU"), capabilities)
