@@ -7,6 +7,8 @@ Alternating rounds over the first N frames of a video, frames per second of:
             undistortion straight to the network's size, letterbox, model, NMS, distance
   whole     the same with the whole frame undistorted first (what a drawing sink needs)
   path+csv  path with tracking on and the CSV sink (what `detect --no-frames` does)
+  path+csv before  the same with the letterbox, distance, tracking and the CSV in the loop's
+            thread (the loop before the reader letterboxed and the finisher thread took over)
   +frames   path+csv with annotated JPEG frames written by their background thread (what
             `detect` does by default)
   +frames sync  the same, each frame encoded and written in the loop's thread (as before)
@@ -15,7 +17,8 @@ Alternating rounds over the first N frames of a video, frames per second of:
   +video sync   the same, each frame encoded in the loop's thread (as before)
 
 Ratios are medians over rounds of (variant / bare) within a round, so a change of machine load
-hits both sides alike. Prints the CPU and its flags.
+hits both sides alike; each round starts with the next variant, so none always runs first.
+Prints the CPU and its flags.
 
 Usage: python benchmarks/bench_video_loop.py examples/video/udacity_highway_1280x720.mp4
            --calib examples/video/udacity_highway_1280x720.intrinsics.json [--frames 38]
@@ -60,6 +63,17 @@ class SyncVideoSink(VideoSink):
         self._writer.drain()
 
 
+class OneStep:
+    """The detector without `preprocess`: the pipeline letterboxes in the loop's thread."""
+
+    def __init__(self, detector: OnnxDetector) -> None:
+        self.detector = detector
+        self.fitted_size = detector.fitted_size
+
+    def __call__(self, frame: np.ndarray) -> Detections:
+        return self.detector(frame)
+
+
 class WholeFrame:
     """The detector without `fitted_size`: the pipeline undistorts the whole frame first."""
 
@@ -88,7 +102,9 @@ def main() -> None:
     tensor, _ = letterbox(first, detector.letterbox_hw or detector.imgsz, detector.stride)
     detector.infer(tensor)  # warm-up
 
-    def path(det: object, csv: bool, extra: type[Sink] | None = None) -> float:
+    def path(
+        det: object, csv: bool, extra: type[Sink] | None = None, overlap: bool = True
+    ) -> float:
         with tempfile.TemporaryDirectory() as tmp:
             sinks: list[Sink] = [CsvSink(Path(tmp) / "detections.csv")] if csv else []
             sinks += [extra(Path(tmp) / "out")] if extra else []
@@ -96,7 +112,7 @@ def main() -> None:
             start = time.perf_counter()
             summary = run(
                 [source], det, calibration, distance, sinks, progress=False,
-                tracking=TrackingOptions() if csv else None,
+                tracking=TrackingOptions() if csv else None, overlap=overlap,
             )  # fmt: skip
             return summary.frames / (time.perf_counter() - start)
 
@@ -104,6 +120,7 @@ def main() -> None:
         "path": lambda: path(detector, csv=False),
         "whole": lambda: path(WholeFrame(detector), csv=False),
         "path+csv": lambda: path(detector, csv=True),
+        "path+csv before": lambda: path(OneStep(detector), csv=True, overlap=False),
         "+frames": lambda: path(detector, csv=True, extra=FrameSink),
         "+frames sync": lambda: path(detector, csv=True, extra=SyncFrameSink),
         "+video": lambda: path(detector, csv=True, extra=VideoSink),
@@ -116,13 +133,18 @@ def main() -> None:
             parser.error(f"--variants: unknown {', '.join(sorted(unknown))}")
         variants = {name: variants[name] for name in chosen}
     fps: dict[str, list[float]] = {"bare": [], **{name: [] for name in variants}}
-    for _ in range(args.rounds):
+
+    def bare() -> float:
         start = time.perf_counter()
         for _ in range(args.frames):
             detector.infer(tensor)
-        fps["bare"].append(args.frames / (time.perf_counter() - start))
-        for name, run_variant in variants.items():
-            fps[name].append(run_variant())
+        return args.frames / (time.perf_counter() - start)
+
+    runs = {"bare": bare, **variants}
+    order = list(runs)
+    for r in range(args.rounds):  # each round starts one variant later: no variant always first
+        for name in order[r % len(order) :] + order[: r % len(order)]:
+            fps[name].append(runs[name]())
     h, w = tensor.shape[2:]
     print(f"CPU: {cpu_features().describe()}; {model.name}, input {h}x{w}")
     print("| variant | frames/s (median) | / bare (median of paired rounds) |")

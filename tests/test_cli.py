@@ -233,16 +233,16 @@ def test_an_interrupted_run_exits_130_and_keeps_its_outputs(
     frames stay in the CSV and the tracking outputs are written."""
     from monodist.detector import OnnxDetector
 
-    real_call = OnnxDetector.__call__
+    real_run = OnnxDetector.detect_tensor  # the model's run in the detect loop
     calls = {"n": 0}
 
-    def stop_at_second(self, frame):
+    def stop_at_second(self, tensor, box):
         calls["n"] += 1
         if calls["n"] == 2:
             stop()
-        return real_call(self, frame)
+        return real_run(self, tensor, box)
 
-    monkeypatch.setattr(OnnxDetector, "__call__", stop_at_second)
+    monkeypatch.setattr(OnnxDetector, "detect_tensor", stop_at_second)
     folder = tmp_path / "seq"
     folder.mkdir()
     for i in range(3):

@@ -334,3 +334,72 @@ def test_distorted_frames_undistort_at_network_size_unless_a_sink_draws(
         for k in ("x1", "y1", "x2", "y2"):
             assert float(ra[k]) == pytest.approx(float(rb[k]), abs=0.2)
         assert float(ra["distance_m"]) == pytest.approx(float(rb["distance_m"]), rel=1e-3)
+
+
+class ThreadRecording(OnnxDetector):
+    """The fake detector, noting which thread letterboxes and which runs the model."""
+
+    def __init__(self, model: Path, *, interrupt_at: int = 0) -> None:
+        super().__init__(model, threads=1)
+        self.threads: dict[str, set[str]] = {"preprocess": set(), "model": set()}
+        self.interrupt_at, self.runs = interrupt_at, 0
+
+    def preprocess(self, frame_bgr: np.ndarray):
+        self.threads["preprocess"].add(threading.current_thread().name)
+        return super().preprocess(frame_bgr)
+
+    def detect_tensor(self, tensor: np.ndarray, box):
+        self.threads["model"].add(threading.current_thread().name)
+        self.runs += 1
+        if self.runs == self.interrupt_at:
+            raise KeyboardInterrupt
+        return super().detect_tensor(tensor, box)
+
+
+class ThreadSink(CsvSink):
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)
+        self.threads: set[str] = set()
+
+    def write(self, result) -> None:
+        self.threads.add(threading.current_thread().name)
+        super().write(result)
+
+
+def test_three_threads_write_what_one_thread_writes(tmp_path: Path, fake_model: Path) -> None:
+    """The reader letterboxes the next frame, the loop's thread runs the model, the finisher
+    does distance, tracking and the sinks: the CSV is byte for byte the one-thread loop's."""
+    from monodist.track.stage import TrackingOptions
+
+    video = write_video(tmp_path / "drive.mp4", 12)
+    calib = CalibrationSource.from_options(KITTI_CALIB)
+    texts = []
+    for overlap in (True, False):
+        detector = ThreadRecording(fake_model)
+        sink = ThreadSink(tmp_path / f"overlap_{overlap}.csv")
+        summary = run(
+            [video], detector, calib, get_method("fused"), [sink], progress=False,
+            tracking=TrackingOptions(), overlap=overlap,
+        )  # fmt: skip
+        assert (summary.frames, summary.boxes) == (12, 24)
+        assert detector.threads == {"preprocess": {"monodist-prefetch"}, "model": {"MainThread"}}
+        assert sink.threads == {"monodist-finish" if overlap else "MainThread"}
+        texts.append(sink.path.read_text())
+    assert texts[0] == texts[1]
+    assert {r["track_id"] for r in read_rows(tmp_path / "overlap_True.csv")[4:]} == {"1", "2"}
+    assert not any(t.name == "monodist-finish" for t in threading.enumerate())
+
+
+def test_ctrl_c_with_frames_in_the_finisher_keeps_them(
+    tmp_path: Path, fake_model: Path, kitti_calib: CalibrationSource
+) -> None:
+    """Frames the model finished before a Ctrl-C reach the sinks, though the finisher had not
+    written them yet; its thread ends with the run."""
+    detector = ThreadRecording(fake_model, interrupt_at=4)
+    video = write_video(tmp_path / "long.mp4", 10)
+    out = tmp_path / "run"
+    summary = run([video], detector, kitti_calib, get_method("pinhole"), sinks(out))
+    assert summary.interrupted and summary.frames == 3
+    assert sorted({r["frame"] for r in read_rows(out / "detections.csv")}) == ["0", "1", "2"]
+    assert len(list((out / "frames" / "long").iterdir())) == 3
+    assert not any(t.name.startswith("monodist-") for t in threading.enumerate())

@@ -22,7 +22,7 @@ from monodist.detections import Detections
 from monodist.errors import MonodistError, first_line
 from monodist.metadata import FORMAT, ModelMetadata
 from monodist.postprocess import batched_nms, decode
-from monodist.preprocess import fitted_size, letterbox
+from monodist.preprocess import Letterbox, fitted_size, letterbox
 from monodist.runtime import import_onnxruntime, session_options
 from monodist.wbf import weighted_boxes_fusion
 
@@ -314,7 +314,15 @@ class OnnxDetector:
 
     def __call__(self, frame_bgr: np.ndarray) -> Detections:
         """One (H, W, 3) uint8 BGR frame -> its boxes in frame pixels, clipped to the frame."""
-        tensor, box = letterbox(frame_bgr, self.letterbox_hw or self.imgsz, self.stride)
+        return self.detect_tensor(*self.preprocess(frame_bgr))
+
+    def preprocess(self, frame_bgr: np.ndarray) -> tuple[np.ndarray, Letterbox]:
+        """The frame letterboxed into this model's input tensor, and how (no model run: the
+        detect loop does this in its reader thread, for the next frame, while the model runs)."""
+        return letterbox(frame_bgr, self.letterbox_hw or self.imgsz, self.stride)
+
+    def detect_tensor(self, tensor: np.ndarray, box: Letterbox) -> Detections:
+        """The boxes of a `preprocess`ed frame, in frame pixels, clipped to the frame."""
         xyxy, score, class_id = self._boxes(tensor)  # network pixels
         if self.tta:
             # the padding is centred, so the mirrored tensor is the mirrored frame's letterbox

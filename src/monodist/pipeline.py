@@ -6,6 +6,12 @@
         detections = tracking(detections, frame.time_s)          # videos and image sequences
         every sink writes (frame, detections)
 
+in three threads, frames in order: a reader decodes, undistorts and letterboxes frame i + 1
+(`_prepare`), the loop's thread runs the model on frame i (`_detect`), a finisher does the
+distance, tracking, drawing and sinks of frame i - 1 (`_finish`). The model and OpenCV release
+the GIL, so on two cores the Python work of the other stages runs while the model computes:
+docs/performance.md has the figures.
+
 What can go wrong, and what happens:
 - The calibration cannot give intrinsics for the first frame of the run: the MonodistError is
   raised before any output exists (nothing is written; the CLI exits 2).
@@ -34,10 +40,11 @@ import contextlib
 import dataclasses
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -48,10 +55,12 @@ from monodist.errors import MonodistError, OutputError
 from monodist.io.prefetch import Prefetch
 from monodist.io.sinks import FrameResult, Sink
 from monodist.io.sources import DEFAULT_FPS, MAX_PIXELS, Frame, FrameSource, open_source
+from monodist.io.writer import BackgroundWriter
 from monodist.names import printable
+from monodist.preprocess import Letterbox
 
 if TYPE_CHECKING:
-    from monodist.camera import CalibrationSource
+    from monodist.camera import CalibrationSource, Intrinsics
     from monodist.io.live import LiveOptions
     from monodist.track.stage import TrackingOptions
 
@@ -64,6 +73,16 @@ class Detector(Protocol):
     """Anything that turns a BGR frame into Detections (monodist.detector.OnnxDetector)."""
 
     def __call__(self, frame_bgr: np.ndarray) -> Detections: ...
+
+
+@runtime_checkable
+class TwoStepDetector(Detector, Protocol):
+    """A detector whose preprocessing runs apart from its model (OnnxDetector): the loop
+    letterboxes the next frame in its reader thread while the model runs on this one."""
+
+    def preprocess(self, frame_bgr: np.ndarray) -> tuple[np.ndarray, Letterbox]: ...
+
+    def detect_tensor(self, tensor: np.ndarray, box: Letterbox) -> Detections: ...
 
 
 @dataclass
@@ -180,6 +199,7 @@ class _Stages:
     annotator: BoxAnnotator | None  # None when no sink wants annotated frames
     progress: bool
     tracking: TrackingOptions | None = None  # None: no tracking
+    overlap: bool = True  # distance, tracking and sinks in a thread beside the detector
 
 
 def run(
@@ -197,6 +217,7 @@ def run(
     max_pixels: int | None = MAX_PIXELS,
     tracking: TrackingOptions | None = None,
     live: LiveOptions | None = None,
+    overlap: bool = True,
 ) -> RunSummary:
     """Detect and measure every frame of every source, feeding the results to `sinks`.
 
@@ -204,14 +225,17 @@ def run(
     `max_frames`, `max_pixels`) or FrameSource objects. The sinks are entered and closed
     here. tracking: track boxes through each video and image sequence (not single images),
     with a fresh tracker per source; None leaves the track fields empty. live: how cameras and
-    streams are read (realtime, reconnects; `monodist.io.live.LiveOptions`). Raises
+    streams are read (realtime, reconnects; `monodist.io.live.LiveOptions`). overlap: run
+    distance, tracking, drawing and the sinks of a frame in a thread of their own while the
+    model runs on the next one (their Python work holds the GIL; the model and the decoder do
+    not); False runs them in the loop's thread after each frame, for comparison. Raises
     MonodistError only when the calibration fails on the run's first frame (before any output);
     every other input problem is recorded per source in the returned summary (see the module
     docstring).
     """
     draw = any(sink.needs_annotated for sink in sinks)
     annotator = (annotator or BoxAnnotator()) if draw else None
-    stages = _Stages(detector, calibration, distance, sinks, annotator, progress, tracking)
+    stages = _Stages(detector, calibration, distance, sinks, annotator, progress, tracking, overlap)
     summary = RunSummary()
     used_stems: set[str] = set()
     start = time.perf_counter()
@@ -270,30 +294,45 @@ def _run_source(
         from monodist.track.stage import TrackingStage
 
         track = TrackingStage(stages.tracking, source.output_fps)
-    # files and videos: the next frame is decoded while this one runs (monodist.io.prefetch);
-    # a live source has its own reader thread
-    frames = Prefetch(source) if source.kind in PREFETCHED else contextlib.nullcontext(source)
+
+    def finish(detected: _Detected) -> None:
+        result = _finish(detected, source, report.stem, stages, track)
+        for sink in stages.sinks:
+            sink.write(result)
+        report.frames += 1
+        report.boxes += len(result.detections)
+        if bar is not None:
+            bar.update(1)
+
+    # Three threads on files and videos: the reader decodes, undistorts and letterboxes the next
+    # frame (monodist.io.prefetch; a live source has its own reader thread), this one runs the
+    # model, and the finisher does distance, tracking and the sinks of the frame before (see
+    # `run`'s `overlap`). Each hand-over is a bounded queue, so memory stays flat.
+    prepared = _prepared(source, stages, first_of_run=summary.frames == 0)
+    frames = Prefetch(prepared) if source.kind in PREFETCHED else contextlib.nullcontext(prepared)
+    finisher = BackgroundWriter("monodist-finish", depth=2) if stages.overlap else None
     try:
         with frames as ahead:
             for frame in ahead:
-                first = summary.frames == 0
-                result = _process(frame, source, report.stem, stages, track, first=first)
-                for sink in stages.sinks:
-                    sink.write(result)
-                report.frames += 1
-                report.boxes += len(result.detections)
-                if bar is not None:
-                    bar.update(1)
+                detected = _detect(frame, stages)
+                if finisher is None:
+                    finish(detected)
+                else:
+                    finisher.submit(partial(finish, detected))
     finally:
-        source.close()  # a live source: stop its reader thread, release the capture
-        for sink in stages.sinks:
-            sink.end_source()
-        if bar is not None:
-            bar.close()
-        report.skipped = list(source.skipped)
-        report.dropped = source.dropped
-        if source.cut_short:
-            report.cut_short = source.cut_reason or "ended early"
+        try:
+            if finisher is not None:
+                finisher.close()  # every detected frame reaches the sinks, even on Ctrl-C
+        finally:
+            source.close()  # a live source: stop its reader thread, release the capture
+            for sink in stages.sinks:
+                sink.end_source()
+            if bar is not None:
+                bar.close()
+            report.skipped = list(source.skipped)
+            report.dropped = source.dropped
+            if source.cut_short:
+                report.cut_short = source.cut_reason or "ended early"
 
 
 def _is_clip(source: FrameSource) -> bool:
@@ -305,21 +344,40 @@ def _is_clip(source: FrameSource) -> bool:
     return False
 
 
-def _process(
-    frame: Frame,
-    source: FrameSource,
-    stem: str,
-    stages: _Stages,
-    track: Callable[[Detections, float], Detections] | None,
-    *,
-    first: bool,
-) -> FrameResult:
-    """One frame through undistortion, detection, distance and annotation.
+@dataclass(frozen=True)
+class _Prepared:
+    """A frame ready for the model: undistorted, and letterboxed if the detector can split."""
+
+    frame: Frame  # frame.image is the image the detector sees (undistorted)
+    intrinsics: Intrinsics  # of the whole frame, frame_wh
+    frame_wh: tuple[int, int]
+    letterboxed: tuple[np.ndarray, Letterbox] | None  # the detector's `preprocess` of it
+
+
+@dataclass(frozen=True)
+class _Detected:
+    """A frame after the detector: its boxes in frame pixels and the camera they are in."""
+
+    frame: Frame
+    detections: Detections
+    intrinsics: Intrinsics
+    frame_wh: tuple[int, int]
+
+
+def _prepared(source: FrameSource, stages: _Stages, *, first_of_run: bool) -> Iterator[_Prepared]:
+    """The source's frames through `_prepare`: read ahead by the Prefetch thread, so the next
+    frame is decoded, undistorted and letterboxed while the model runs on this one."""
+    for n, frame in enumerate(source):
+        yield _prepare(frame, stages, first=first_of_run and n == 0)
+
+
+def _prepare(frame: Frame, stages: _Stages, *, first: bool) -> _Prepared:
+    """One frame through undistortion and the detector's preprocessing.
 
     When no sink draws on the frame, a frame with lens distortion is undistorted straight to the
     size the detector shrinks it to (one remap of a quarter of the pixels for a 1280x720 frame,
-    instead of a remap and a resize); its boxes are then scaled back to frame pixels, so every
-    output is in the pixels of the whole undistorted frame either way.
+    instead of a remap and a resize); its boxes are scaled back to frame pixels in `_detect`, so
+    every output is in the pixels of the whole undistorted frame either way.
     """
     h, w = frame.image.shape[:2]
     fitted = getattr(stages.detector, "fitted_size", None)
@@ -332,17 +390,45 @@ def _process(
         if first:  # nothing has been written yet: fail the whole run
             raise _CalibrationFailed(e) from None
         raise
-    detections = stages.detector(image)
+    if image.shape[:2] != (h, w):
+        intrinsics = intrinsics.scaled_to(w, h)
+    if image is not frame.image:  # sinks see the frame the detector saw
+        frame = dataclasses.replace(frame, image=image)
+    detector = stages.detector
+    letterboxed = detector.preprocess(image) if isinstance(detector, TwoStepDetector) else None
+    return _Prepared(frame, intrinsics, (w, h), letterboxed)
+
+
+def _detect(prepared: _Prepared, stages: _Stages) -> _Detected:
+    """The model on one prepared frame: its boxes in whole-frame pixels."""
+    image = prepared.frame.image
+    detector = stages.detector
+    if prepared.letterboxed is not None and isinstance(detector, TwoStepDetector):
+        detections = detector.detect_tensor(*prepared.letterboxed)
+    else:
+        detections = detector(image)
+    w, h = prepared.frame_wh
     if image.shape[:2] != (h, w):  # undistorted at the network's size: back to frame pixels
         sx, sy = w / image.shape[1], h / image.shape[0]
         detections = detections.with_fields(
             xyxy=detections.xyxy * np.array([sx, sy, sx, sy], np.float32)
         )
-        intrinsics = intrinsics.scaled_to(w, h)
-    detections = stages.distance(detections, intrinsics, (w, h))
+    return _Detected(prepared.frame, detections, prepared.intrinsics, prepared.frame_wh)
+
+
+def _finish(
+    detected: _Detected,
+    source: FrameSource,
+    stem: str,
+    stages: _Stages,
+    track: Callable[[Detections, float], Detections] | None,
+) -> FrameResult:
+    """A detected frame through distance, tracking and annotation: what the sinks get."""
+    frame = detected.frame
+    detections = stages.distance(detected.detections, detected.intrinsics, detected.frame_wh)
     if track is not None:
         detections = track(detections, frame.time_s)
-    annotated = None if stages.annotator is None else stages.annotator.annotate(image, detections)
-    if image is not frame.image:  # sinks see the frame the detector saw
-        frame = dataclasses.replace(frame, image=image)
-    return FrameResult(source, stem, frame, detections, annotated, intrinsics)
+    annotated = None
+    if stages.annotator is not None:
+        annotated = stages.annotator.annotate(frame.image, detections)
+    return FrameResult(source, stem, frame, detections, annotated, detected.intrinsics)
