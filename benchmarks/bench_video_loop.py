@@ -18,6 +18,8 @@ Alternating rounds over the first N frames of a video, frames per second of:
 
 Ratios are medians over rounds of (variant / bare) within a round, so a change of machine load
 hits both sides alike; each round starts with the next variant, so none always runs first.
+Each variant is also paired with the first one listed, with the rounds it won: on a VM whose
+speed wanders by 10 % between rounds, a 3 % difference needs a dozen rounds or more.
 Prints the CPU and its flags.
 
 Usage: python benchmarks/bench_video_loop.py examples/video/udacity_highway_1280x720.mp4
@@ -147,11 +149,17 @@ def main() -> None:
             fps[name].append(runs[name]())
     h, w = tensor.shape[2:]
     print(f"CPU: {cpu_features().describe()}; {model.name}, input {h}x{w}")
-    print("| variant | frames/s (median) | / bare (median of paired rounds) |")
-    print("|---|---:|---:|")
+    first = next(name for name in fps if name != "bare")
+    print(f"| variant | frames/s (median) | / bare | / {first} (rounds it is faster) |")
+    print("|---|---:|---:|---:|")
     for name, values in fps.items():
-        ratio = statistics.median(v / b for v, b in zip(values, fps["bare"], strict=True))
-        print(f"| {name} | {statistics.median(values):.2f} | {ratio:.3f} |")
+        to_bare = [v / b for v, b in zip(values, fps["bare"], strict=True)]
+        to_first = [v / f for v, f in zip(values, fps[first], strict=True)]
+        wins = sum(r > 1 for r in to_first)
+        print(
+            f"| {name} | {statistics.median(values):.2f} | {statistics.median(to_bare):.3f} "
+            f"| {statistics.median(to_first):.3f} ({wins}/{args.rounds}) |"
+        )
 
 
 if __name__ == "__main__":
