@@ -324,6 +324,19 @@ def test_python_dash_m(tmp_path: Path, model: Path) -> None:
     assert proc.stderr.strip().splitlines() == [expected]
 
 
+def test_help_into_a_closed_pipe_is_quiet() -> None:
+    """`monodist batch --help | head -3`: the reader goes away mid-output; no traceback (it
+    printed two, the second from a handler for an exception type typer 0.29 no longer has)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "monodist", "batch", "--help"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    proc.stdout.close()  # type: ignore[union-attr]  # before the help is written: EPIPE
+    err = proc.stderr.read()  # type: ignore[union-attr]
+    assert proc.wait(timeout=60) == 1
+    assert "Traceback" not in err, err
+
+
 def test_detect_never_imports_torch(tmp_path: Path, model: Path) -> None:
     script = textwrap.dedent(
         f"""

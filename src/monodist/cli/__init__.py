@@ -29,10 +29,12 @@ from collections.abc import Sequence
 
 import typer
 
-try:  # typer 0.2x carries its own copy of click; older releases use click itself
+try:  # typer 0.2x carries its own copy of click (and keeps Abort apart); older ones use click
     from typer._click import exceptions as _click
+    from typer.exceptions import Abort
 except ImportError:  # pragma: no cover - depends on the installed typer
     from click import exceptions as _click
+    from click.exceptions import Abort
 
 # The command modules, not their functions: `from monodist.cli.detect import detect` here would
 # hide the module monodist.cli.detect behind the function of the same name.
@@ -106,7 +108,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     except _click.ClickException as e:
         print(f"error: {e.format_message()}", file=sys.stderr)
         sys.exit(e.exit_code)
-    except _click.Abort:  # Ctrl-C while the options were parsed, before a command ran
+    except Abort:  # Ctrl-C while the options were parsed, before a command ran
         print("interrupted", file=sys.stderr)
         sys.exit(130)
     except MonodistError as e:  # raised outside a command body (should not happen)
