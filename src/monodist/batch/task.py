@@ -318,9 +318,12 @@ def _run(
     events = _event_sink(options, partials)
     if events is not None:
         sinks.append(events)
+    # The finisher thread pays where the model's threads leave gaps (2+ threads); a 1-thread
+    # worker beside others that fill the cores ran 4-5 % slower with it (docs/performance.md).
     summary = pipeline.run(
-        [source], detector, calibration, method, sinks, progress=False, tracking=options.tracking
-    )
+        [source], detector, calibration, method, sinks, progress=False,
+        tracking=options.tracking, overlap=options.threads > 1,
+    )  # fmt: skip
     if summary.interrupted:
         raise KeyboardInterrupt
     source_report = summary.sources[0]
