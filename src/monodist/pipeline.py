@@ -9,8 +9,8 @@
 in three threads, frames in order: a reader decodes, undistorts and letterboxes frame i + 1
 (`_prepare`), the loop's thread runs the model on frame i (`_detect`), a finisher does the
 distance, tracking, drawing and sinks of frame i - 1 (`_finish`). The model and OpenCV release
-the GIL, so on two cores the Python work of the other stages runs while the model computes:
-docs/performance.md has the figures.
+the GIL, so the other stages' work runs in the gaps the model's threads leave, or on a spare
+core (docs/performance.md: 1.00-1.13x the one-thread loop on two cores).
 
 What can go wrong, and what happens:
 - The calibration cannot give intrinsics for the first frame of the run: the MonodistError is
@@ -295,8 +295,8 @@ def _run_source(
 
         track = TrackingStage(stages.tracking, source.output_fps)
 
-    def finish(detected: _Detected) -> None:
-        result = _finish(detected, source, report.stem, stages, track)
+    def finish(prepared: _Prepared, detections: Detections) -> None:
+        result = _finish(prepared, detections, source, report.stem, stages, track)
         for sink in stages.sinks:
             sink.write(result)
         report.frames += 1
@@ -314,11 +314,11 @@ def _run_source(
     try:
         with frames as ahead:
             for frame in ahead:
-                detected = _detect(frame, stages)
+                detections = _detect(frame, stages)
                 if finisher is None:
-                    finish(detected)
+                    finish(frame, detections)
                 else:
-                    finisher.submit(partial(finish, detected))
+                    finisher.submit(partial(finish, frame, detections))
     finally:
         try:
             if finisher is not None:
@@ -352,16 +352,6 @@ class _Prepared:
     intrinsics: Intrinsics  # of the whole frame, frame_wh
     frame_wh: tuple[int, int]
     letterboxed: tuple[np.ndarray, Letterbox] | None  # the detector's `preprocess` of it
-
-
-@dataclass(frozen=True)
-class _Detected:
-    """A frame after the detector: its boxes in frame pixels and the camera they are in."""
-
-    frame: Frame
-    detections: Detections
-    intrinsics: Intrinsics
-    frame_wh: tuple[int, int]
 
 
 def _prepared(source: FrameSource, stages: _Stages, *, first_of_run: bool) -> Iterator[_Prepared]:
@@ -399,7 +389,7 @@ def _prepare(frame: Frame, stages: _Stages, *, first: bool) -> _Prepared:
     return _Prepared(frame, intrinsics, (w, h), letterboxed)
 
 
-def _detect(prepared: _Prepared, stages: _Stages) -> _Detected:
+def _detect(prepared: _Prepared, stages: _Stages) -> Detections:
     """The model on one prepared frame: its boxes in whole-frame pixels."""
     image = prepared.frame.image
     detector = stages.detector
@@ -413,22 +403,23 @@ def _detect(prepared: _Prepared, stages: _Stages) -> _Detected:
         detections = detections.with_fields(
             xyxy=detections.xyxy * np.array([sx, sy, sx, sy], np.float32)
         )
-    return _Detected(prepared.frame, detections, prepared.intrinsics, prepared.frame_wh)
+    return detections
 
 
 def _finish(
-    detected: _Detected,
+    prepared: _Prepared,
+    detections: Detections,
     source: FrameSource,
     stem: str,
     stages: _Stages,
     track: Callable[[Detections, float], Detections] | None,
 ) -> FrameResult:
-    """A detected frame through distance, tracking and annotation: what the sinks get."""
-    frame = detected.frame
-    detections = stages.distance(detected.detections, detected.intrinsics, detected.frame_wh)
+    """A frame's detections through distance, tracking and annotation: what the sinks get."""
+    frame = prepared.frame
+    detections = stages.distance(detections, prepared.intrinsics, prepared.frame_wh)
     if track is not None:
         detections = track(detections, frame.time_s)
     annotated = None
     if stages.annotator is not None:
         annotated = stages.annotator.annotate(frame.image, detections)
-    return FrameResult(source, stem, frame, detections, annotated, detected.intrinsics)
+    return FrameResult(source, stem, frame, detections, annotated, prepared.intrinsics)
