@@ -35,6 +35,10 @@ def main() -> None:
         "--no-mosaic", action="store_true",
         help="whole frames only: a closing stage at the validation's frame layout",
     )  # fmt: skip
+    parser.add_argument(
+        "--freeze", action="append", default=[], choices=["backbone", "neck"],
+        help="keep this part of the --init model as it is (repeatable)",
+    )  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     config = TrainConfig(
@@ -52,6 +56,7 @@ def main() -> None:
         workers=1,
         lr0=args.lr0,
         warmup_epochs=args.warmup_epochs,
+        freeze=tuple(args.freeze),
     )
     train(config, progress=False)
 

@@ -319,3 +319,29 @@ def test_fine_tune_keeps_biases_and_ema_near_the_init() -> None:
     ema.update(model)  # one step of weights far off: the warm EMA moves by 1 - 0.995
     after = ema.ema.state_dict()["backbone.stem.0.conv.weight"]
     assert torch.allclose(after, before * 0.995, atol=1e-3 * before.abs().max())
+
+
+def test_frozen_backbone_stays_as_the_init(tmp_path: Path) -> None:
+    """`freeze=("backbone",)`: its weights and its norms' running statistics come out as they
+    went in; the neck and head train."""
+    init = build_model(ModelConfig("cbam-yolov7-tiny", 5))
+    path = tmp_path / "init.pt"
+    save_checkpoint(
+        path, {"state_dict": init.state_dict(), "config": {"model": {"arch": "cbam-yolov7-tiny"}}}
+    )
+    config = small_config(tmp_path / "run", init=path, epochs=1, warmup_epochs=0.0)
+    train(replace(config, freeze=("backbone",)), progress=False)
+    raw = load_checkpoint(tmp_path / "run" / "last.pt")["train_state"]["model"]  # not the EMA
+    before = init.state_dict()
+    backbone = [n for n in before if n.startswith("backbone.")]
+    assert all(torch.equal(raw[n], before[n]) for n in backbone)  # running stats too
+    neck_stats = [n for n in before if n.startswith("neck.") and n.endswith(".running_mean")]
+    assert all(not torch.equal(raw[n], before[n]) for n in neck_stats)  # the neck trained
+    assert not torch.equal(raw["neck.spp.cv1.conv.weight"], before["neck.spp.cv1.conv.weight"])
+
+
+def test_freeze_names_a_part_of_an_init(tmp_path: Path) -> None:
+    with pytest.raises(MonodistError, match="cannot freeze head: only backbone, neck"):
+        train(small_config(tmp_path, init=Path("default"), freeze=("head",)), progress=False)
+    with pytest.raises(MonodistError, match="freeze keeps parts of the --init model"):
+        train(small_config(tmp_path, freeze=("backbone",)), progress=False)

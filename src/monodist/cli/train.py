@@ -129,6 +129,15 @@ def train(
             rich_help_panel=MODEL,
         ),
     ] = None,
+    freeze: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Keep this part of the --init model as it is: backbone or neck (repeatable). "
+            "A frozen backbone halves the step time and spares a small folder's fine-tune "
+            "from re-learning the features.",
+            rich_help_panel=MODEL,
+        ),
+    ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue OUT/last.pt.", rich_help_panel=MODEL)
     ] = False,
@@ -201,6 +210,7 @@ def train(
             "val_every": val_every,
             "val_data": val_data,
             "paste_positions": paste_positions,
+            "freeze": None if not freeze else tuple(freeze),
         }
         options = {key: value for key, value in given.items() if value is not None}
         if out is not None:

@@ -104,9 +104,14 @@ class TrainConfig:
     checkpoint_s: float = 300.0  # within an epoch, write last.pt this often (0: every batch)
     val_data: Path | None = None  # validate on this KITTI folder (all of it) instead of a split
     paste_positions: Path | None = None  # copy-paste: text file of normalised vehicle boxes
+    # parts of the init kept as they are (FREEZABLE): a fine-tune on a small folder changes
+    # only the rest, and a frozen backbone halves the step time
+    freeze: tuple[str, ...] = ()
     conf_thres: float = 0.001  # validation NMS settings (YOLO's test.py values)
     iou_thres: float = 0.6
 
+
+FREEZABLE = ("backbone", "neck")  # TrainConfig.freeze: the model's top-level parts but the head
 
 # The EMA's update count a fine-tune (--init) starts at: decay 0.995, a memory of ~200 steps.
 FINE_TUNE_EMA_UPDATES = 10_600
@@ -173,6 +178,8 @@ def train(config: TrainConfig, progress: bool = True) -> Path:
         if matched == 0:
             raise MonodistError(f"no tensor fits {config.arch}", path=config.init)
     model = model.to(device, memory_format=torch.channels_last)
+    for part in config.freeze:  # no gradients; train_one_epoch keeps their norms' stats
+        getattr(model, part).requires_grad_(False)
 
     train_set, val_set = make_datasets(config, train_ids, val_ids, int(model.strides.max()))
     if not any(len(frame.boxes.xyxy) for frame in train_set.frames):
@@ -298,6 +305,8 @@ def train_one_epoch(
     returns the mean (box, obj, cls) losses and the last lr. Every `config.checkpoint_s`
     seconds `save_within` gets the epoch's state so far (a mid-epoch checkpoint)."""
     model.train()
+    for part in config.freeze:
+        getattr(model, part).eval()
     start = start or EpochStart()
     device = next(model.parameters()).device
     n_batches = start.batches + len(loader)
@@ -457,6 +466,11 @@ def _check(config: TrainConfig) -> TrainConfig:
             raise MonodistError(f"{name} must be at least 1, got {value}")
     if config.imgsz % 32:
         raise MonodistError(f"imgsz {config.imgsz} is not a multiple of 32")
+    unknown = sorted(set(config.freeze) - set(FREEZABLE))
+    if unknown:
+        raise MonodistError(f"cannot freeze {', '.join(unknown)}: only {', '.join(FREEZABLE)}")
+    if config.freeze and config.init is None:
+        raise MonodistError("freeze keeps parts of the --init model: give --init too")
     if not 0 < config.lr0 <= 1:  # torch refuses a negative rate only at the optimiser
         raise MonodistError(f"learning rate lr0 (--lr0) must be in (0, 1], got {config.lr0:g}")
     return replace(
@@ -465,6 +479,7 @@ def _check(config: TrainConfig) -> TrainConfig:
         out=Path(config.out),
         classes=tuple(config.classes),
         ignore_types=tuple(config.ignore_types),
+        freeze=tuple(config.freeze),
     )
 
 
@@ -525,13 +540,16 @@ def make_optimizer(model: nn.Module, config: TrainConfig) -> torch.optim.SGD:
     no_decay, decay, biases = [], [], []
     for module in model.modules():
         for name, param in module.named_parameters(recurse=False):
+            if not param.requires_grad:  # a frozen part (config.freeze)
+                continue
             if name == "bias":
                 biases.append(param)
             elif name == "weight" and isinstance(module, nn.Conv2d | nn.Linear):
                 decay.append(param)
             else:  # BatchNorm weights, implicit-knowledge vectors, ...
                 no_decay.append(param)
-    assert len(no_decay) + len(decay) + len(biases) == len(list(model.parameters()))
+    trained = [param for param in model.parameters() if param.requires_grad]
+    assert len(no_decay) + len(decay) + len(biases) == len(trained)
     weight_decay = config.weight_decay * config.batch / NOMINAL_BATCH
     return torch.optim.SGD(
         [
