@@ -396,7 +396,10 @@ def test_ctrl_c_stops_the_reader_and_releases_the_stream(serve, tmp_path: Path) 
 def test_stdin_in_process(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     data = write_clip(tmp_path / "clip.mp4").read_bytes()
     monkeypatch.setattr(
-        sys, "stdin", SimpleNamespace(isatty=lambda: False, buffer=io.BytesIO(data))
+        sys,
+        "stdin",
+        # a BufferedReader, as sys.stdin.buffer is: the emptiness check peeks and takes nothing
+        SimpleNamespace(isatty=lambda: False, buffer=io.BufferedReader(io.BytesIO(data))),
     )
     source = open_source("-")
     assert (source.stem, source.fps) == ("stdin", 10.0)
@@ -406,9 +409,9 @@ def test_stdin_in_process(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
 
 
 def test_empty_or_terminal_stdin_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
-    empty = SimpleNamespace(isatty=lambda: False, buffer=io.BytesIO(b""))
+    empty = SimpleNamespace(isatty=lambda: False, buffer=io.BufferedReader(io.BytesIO(b"")))
     monkeypatch.setattr(sys, "stdin", empty)
-    with pytest.raises(MonodistError, match=r"^-: cannot open stream: "):
+    with pytest.raises(MonodistError, match=r"^-: cannot open stream: standard input is empty"):
         open_source("-")
     monkeypatch.setattr(sys, "stdin", SimpleNamespace(isatty=lambda: True))
     with pytest.raises(MonodistError, match="terminal"):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import shutil
 import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -402,4 +403,30 @@ def test_ctrl_c_with_frames_in_the_finisher_keeps_them(
     assert summary.interrupted and summary.frames == 3
     assert sorted({r["frame"] for r in read_rows(out / "detections.csv")}) == ["0", "1", "2"]
     assert len(list((out / "frames" / "long").iterdir())) == 3
+    assert not any(t.name.startswith("monodist-") for t in threading.enumerate())
+
+
+def test_a_sink_failing_in_the_finisher_stops_the_run_at_that_frame(
+    tmp_path: Path, fake_model: Path, kitti_calib: CalibrationSource
+) -> None:
+    """Disk full in the finisher's thread: the run stops with the error, and no sink gets a
+    frame past the failing one, though the model had finished more frames by then."""
+    from monodist.errors import OutputError
+    from monodist.io.sinks import Sink
+
+    class FullOnThird(Sink):
+        n = 0
+
+        def write(self, result) -> None:
+            self.n += 1
+            if self.n == 3:
+                time.sleep(0.5)  # the loop queues the next frames meanwhile
+                raise OutputError("disk full", path=tmp_path / "x")
+
+    csv_sink = CsvSink(tmp_path / "d.csv")
+    video = write_video(tmp_path / "long.mp4", 12)
+    with pytest.raises(OutputError, match="disk full"):
+        run([video], ThreadRecording(fake_model), kitti_calib, get_method("pinhole"),
+            [FullOnThird(), csv_sink], progress=False)  # fmt: skip
+    assert sorted({r["frame"] for r in read_rows(tmp_path / "d.csv")}) == ["0", "1"]
     assert not any(t.name.startswith("monodist-") for t in threading.enumerate())

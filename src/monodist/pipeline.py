@@ -295,10 +295,19 @@ def _run_source(
 
         track = TrackingStage(stages.tracking, source.output_fps)
 
+    failed = False  # a frame's finishing raised: the frames queued after it are dropped
+
     def finish(prepared: _Prepared, detections: Detections) -> None:
-        result = _finish(prepared, detections, source, report.stem, stages, track)
-        for sink in stages.sinks:
-            sink.write(result)
+        nonlocal failed
+        if failed:  # the loop stops at its next hand-over; no sink gets frames past a failure
+            return
+        try:
+            result = _finish(prepared, detections, source, report.stem, stages, track)
+            for sink in stages.sinks:
+                sink.write(result)
+        except BaseException:
+            failed = True
+            raise
         report.frames += 1
         report.boxes += len(result.detections)
         if bar is not None:

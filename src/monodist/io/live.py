@@ -299,10 +299,14 @@ class _AvReader:
 
 def _stdin() -> Any:
     """Standard input as a binary file for PyAV; refused when it is a terminal (nothing piped
-    in: reading would wait for typed bytes)."""
+    in: reading would wait for typed bytes) or empty (FFmpeg would call it invalid data)."""
     if sys.stdin is None or sys.stdin.isatty():
         raise _StreamLost("standard input is a terminal: pipe a video into it (... | detect -)")
-    return sys.stdin.buffer
+    stream = sys.stdin.buffer
+    # peek waits for the first bytes of a pipe, or its end, and consumes nothing
+    if hasattr(stream, "peek") and not stream.peek(1):
+        raise _StreamLost("standard input is empty: nothing was piped in")
+    return stream
 
 
 class _CameraReader:
