@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from monodist.errors import MonodistError
+from monodist.errors import MonodistError, first_line
 from monodist.metadata import ModelMetadata, read_props, write_props
 from monodist.runtime import import_onnxruntime
 from monodist.train.bias_correction import correct_biases
@@ -231,7 +231,7 @@ def verify_onnx(
     try:
         onnx.checker.check_model(str(path))
     except onnx.checker.ValidationError as exc:
-        raise MonodistError(f"exported ONNX is invalid: {str(exc).splitlines()[0]}", path) from None
+        raise MonodistError(f"exported ONNX is invalid: {first_line(exc)}", path) from None
     session = _session(path)
     generator = torch.Generator().manual_seed(seed)
     was_training = model.training
