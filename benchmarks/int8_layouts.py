@@ -36,6 +36,7 @@ LAYOUTS = {
     "7-bit/minmax": (True, "minmax", False),
     "7-bit/percentile": (True, "percentile", False),
     "7-bit/entropy": (True, "entropy", False),
+    "7-bit/mse": (True, "mse", False),
     "7-bit/entropy/bias-corrected": (True, "entropy", True),
 }
 

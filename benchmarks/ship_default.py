@@ -1,7 +1,7 @@
 """Ship a trained detector as the default: ONNX, its int8 copy and a fine-tunable checkpoint.
 
 Writes into models/ (replacing what is there): `default.onnx` (fp32, verified against
-PyTorch), `default-int8.onnx` (static int8, 7-bit weights, percentile ranges from CALIB:
+PyTorch), `default-int8.onnx` (static int8, 7-bit weights, least-squares ranges from CALIB:
 training-pool frames, never validation frames; the layout measured best for the shipped model,
 models/README.md) and `default.pt` (the EMA
 weights in fp16 with the model and training config, no optimizer state: what `monodist train
@@ -72,7 +72,7 @@ def main() -> None:
     parser.add_argument("--val", type=Path, action="append", required=True)
     parser.add_argument("--models", type=Path, default=Path("models"))
     parser.add_argument(
-        "--calibration", choices=CALIBRATIONS, default="percentile",
+        "--calibration", choices=CALIBRATIONS, default="mse",
         help="activation ranges of the int8 copy (int8_layouts.py compares them)",
     )  # fmt: skip
     parser.add_argument(

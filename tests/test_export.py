@@ -108,6 +108,38 @@ def test_int8_export(exported: ExportReport, tmp_path: Path) -> None:
     assert np.median(np.abs(int8[0, :, :2] - fp32[0, :, :2])) < 8  # centres, input pixels
 
 
+def test_int8_mse_ranges_reach_the_graph(exported: ExportReport, tmp_path: Path) -> None:
+    """calibration="mse": each convolution's output, which only its LeakyReLU reads, gets a
+    lopsided range (percentile ranges there are symmetric: zero point ~128)."""
+
+    def pre_activation_zero_points(calibration: str) -> list[int]:
+        report = quantize_int8(
+            exported.path, tmp_path / f"{calibration}.onnx", KITTI_IMAGES, imgsz=320,
+            timing_runs=1, calibration=calibration, bias_correction=False,
+        )  # fmt: skip
+        graph = onnx.load(str(report.path))
+        stored = {t.name: onnx.numpy_helper.to_array(t) for t in graph.graph.initializer}
+        return [
+            int(stored[n.input[2]])
+            for n in graph.graph.node
+            if n.op_type == "QuantizeLinear" and n.input[0].endswith("/conv/Conv_output_0")
+        ]
+
+    mse, percentile = pre_activation_zero_points("mse"), pre_activation_zero_points("percentile")
+    assert len(mse) == len(percentile) > 40
+    assert np.median(mse) < np.median(percentile) - 5
+    report_path = tmp_path / "mse.onnx"
+    import cv2
+
+    from monodist.preprocess import letterbox
+
+    x, _ = letterbox(cv2.imread(str(KITTI_IMAGES[0])), 320)
+    (fp32,) = _session(exported.path).run(["output"], {"images": x})
+    (int8,) = _session(report_path).run(["output"], {"images": x})
+    corr = [np.corrcoef(fp32[0, :, c], int8[0, :, c])[0, 1] for c in range(fp32.shape[-1])]
+    assert min(corr) > 0.6, corr
+
+
 def test_int8_calibrates_on_frames_of_different_shapes(
     exported: ExportReport, tmp_path: Path
 ) -> None:

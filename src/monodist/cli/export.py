@@ -79,10 +79,10 @@ def export(
     calibration: Annotated[
         Calibration,
         typer.Option(
-            help="How --int8 sets activation ranges (entropy: closest to fp32).",
+            help="How --int8 sets activation ranges (mse: least rounding error, closest to fp32).",
             rich_help_panel=MODEL,
         ),
-    ] = Calibration.entropy,
+    ] = Calibration.mse,
     training_data: Annotated[
         str | None,
         typer.Option(

@@ -86,6 +86,7 @@ class Calibration(StrEnum):
 
     entropy = "entropy"
     minmax = "minmax"
+    mse = "mse"
     percentile = "percentile"
 
 

@@ -28,7 +28,7 @@ import statistics
 import tempfile
 import time
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -42,6 +42,7 @@ from monodist.metadata import ModelMetadata, read_props, write_props
 from monodist.runtime import import_onnxruntime
 from monodist.train.bias_correction import correct_biases
 from monodist.train.checkpoint import arch_of, read_checkpoint
+from monodist.train.int8_ranges import mse_ranges, quantised_activations
 from monodist.train.model import (
     ARCHS,
     STRIDES,
@@ -54,7 +55,8 @@ from monodist.train.model import (
 
 PARITY_TOLERANCE = 1e-4
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
-CALIBRATIONS = ("entropy", "minmax", "percentile")  # activation range methods of quantize_int8
+# activation range methods of quantize_int8
+CALIBRATIONS = ("entropy", "minmax", "mse", "percentile")
 
 
 @dataclass(frozen=True)
@@ -288,8 +290,8 @@ def quantize_int8(
     *,
     timing_runs: int = 7,
     reduce_range: bool = True,
-    calibration: str = "entropy",
-    bias_correction: bool = True,
+    calibration: str = "mse",
+    bias_correction: bool = False,
 ) -> Int8Report:
     """Static QDQ int8 copy of an exported model, calibrated on letterboxed images.
 
@@ -300,10 +302,12 @@ def quantize_int8(
     a Skylake-class Xeon); 2 * 255 * 63 fits, so the model computes the same on every x86 CPU.
     `reduce_range=False` gives the 8-bit layout, for comparing the two
     (benchmarks/int8_layouts.py).
-    Activation ranges (`calibration`): "entropy" (onnxruntime's KL-divergence thresholds, the
-    default) came closest to fp32 on the validation drives; "minmax" takes each tensor's extremes
-    and "percentile" its 99.999th percentile (models/README.md has the figures). The histogram
-    methods see one image at a time, so calibration images may differ in shape.
+    Activation ranges (`calibration`): "mse" (the default; `monodist.train.int8_ranges`) gives
+    each tensor the range of least squared rounding error, measured after the LeakyReLU where
+    one follows, and came closest to fp32 on the shipped detector; "entropy" (onnxruntime's
+    KL-divergence thresholds), "minmax" (each tensor's extremes) and "percentile" (its
+    99.999th percentile) are onnxruntime's own (models/README.md has the figures). Every method
+    sees one image at a time, so calibration images may differ in shape.
     Kept float: the box decoding tail and the three 1x1 head convs (uint8
     box coordinates would be ~5 px coarse at 1248 px, and those convs are a tiny share of the
     work), the CBAM modules (nodes under `/cbam/`): onnxruntime has no uint8 kernels for
@@ -312,7 +316,8 @@ def quantize_int8(
     stem convs (`/backbone/stem/`): the largest single loss of signal-to-quantisation-noise
     (32 -> 26 dB after them on the shipped detector, the output reaches ~10 dB), for ~8 % of
     the work. `bias_correction` folds each quantised conv's mean weight-rounding shift into its
-    float bias first (`monodist.train.bias_correction`). Metadata is
+    float bias first (`monodist.train.bias_correction`; off by default: it cost the shipped
+    detector AP). Metadata is
     copied from the fp32 model. Both models are timed (median of `timing_runs` after a warm-up,
     interleaved) on the first calibration image.
     """
@@ -341,18 +346,51 @@ def quantize_int8(
         # __len__ and set_range let onnxruntime calibrate in slices (CalibStridedMinMax, which
         # despite its name serves every method): one image per slice, so the histogram
         # methods never stack activations of different shapes.
-        def __init__(self) -> None:
-            self.set_range(0, len(inputs))
+        def __init__(self, frames: Sequence[np.ndarray]) -> None:
+            self.frames = frames
+            self.set_range(0, len(frames))
 
         def __len__(self) -> int:
-            return len(inputs)
+            return len(self.frames)
 
         def set_range(self, start_index: int, end_index: int) -> None:
-            self._it: Iterator[np.ndarray] = iter(inputs[start_index:end_index])
+            self._it: Iterator[np.ndarray] = iter(self.frames[start_index:end_index])
 
         def get_next(self) -> dict[str, np.ndarray] | None:
             x = next(self._it, None)
             return None if x is None else {"images": x}
+
+    def quantise(
+        source: Path, target: Path, frames: Sequence[np.ndarray], method: str,
+        overrides: Mapping[str, tuple[float, float]], keep_float: list[str],
+    ) -> None:  # fmt: skip
+        # onnxruntime's histogram calibrators print their bin counts: keep stdout for our lines
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            quantize_static(
+                str(source),
+                str(target),
+                Reader(frames),
+                quant_format=QuantFormat.QDQ,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                per_channel=True,
+                reduce_range=reduce_range,  # 7-bit weights: no 16-bit saturation without VNNI
+                nodes_to_exclude=keep_float,
+                calibrate_method={
+                    "entropy": CalibrationMethod.Entropy,
+                    "minmax": CalibrationMethod.MinMax,
+                    "percentile": CalibrationMethod.Percentile,
+                }[method],
+                extra_options={
+                    "CalibStridedMinMax": 1,
+                    "CalibPercentile": 99.999,
+                    "TensorQuantOverrides": {
+                        name: [{"rmin": np.array(lo, np.float32), "rmax": np.array(hi, np.float32)}]
+                        for name, (lo, hi) in overrides.items()
+                    },
+                },
+            )
 
     output.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="monodist-int8-") as tmp:
@@ -367,26 +405,16 @@ def quantize_int8(
         if bias_correction:
             correct_biases(graph, inputs, reduce_range=reduce_range, skip=keep_float)
             onnx.save(graph, str(pre))
-        # onnxruntime's histogram calibrators print their bin counts: keep stdout for our lines
-        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
-            warnings.simplefilter("ignore")
-            quantize_static(
-                str(pre),
-                str(output),
-                Reader(),
-                quant_format=QuantFormat.QDQ,
-                activation_type=QuantType.QUInt8,
-                weight_type=QuantType.QInt8,
-                per_channel=True,
-                reduce_range=reduce_range,  # 7-bit weights: no 16-bit saturation without VNNI
-                nodes_to_exclude=keep_float,
-                calibrate_method={
-                    "entropy": CalibrationMethod.Entropy,
-                    "minmax": CalibrationMethod.MinMax,
-                    "percentile": CalibrationMethod.Percentile,
-                }[calibration],
-                extra_options={"CalibStridedMinMax": 1, "CalibPercentile": 99.999},
-            )
+        if calibration == "mse":
+            # a first pass on one frame names the tensors onnxruntime quantises; every one of
+            # them then gets its range from us, so the final pass calibrates on one frame too
+            first = Path(tmp) / "first.onnx"
+            quantise(pre, first, inputs[:1], "minmax", {}, keep_float)
+            names = quantised_activations(onnx.load(str(first)))
+            ranges = mse_ranges(graph, names, inputs)
+            quantise(pre, output, inputs[:1], "minmax", ranges, keep_float)
+        else:
+            quantise(pre, output, inputs, calibration, {}, keep_float)
     write_props(output, read_props(fp32_path))
 
     x = inputs[0]
@@ -411,7 +439,7 @@ def export_from_checkpoint(
     opset: int = 17,
     int8: bool = False,
     calib_images: Path | None = None,
-    calibration: str = "entropy",
+    calibration: str = "mse",
     num_classes: int | None = None,
     names: Sequence[str] | None = None,
     training_data: str | None = None,
