@@ -94,30 +94,41 @@ def test_int8_export(exported: ExportReport, tmp_path: Path) -> None:
     props = _session(report.path).get_modelmeta().custom_metadata_map
     assert ModelMetadata.from_props(props) == exported.metadata
 
+    fp32, int8 = _outputs(exported.path, report.path, 640)
+    assert int8.shape == fp32.shape
+    # loosely close: every column (box, objectness, classes) strongly correlated with fp32
+    corr = _column_correlations(fp32, int8)
+    assert min(corr) > 0.6, corr
+    assert np.median(np.abs(int8[0, :, :2] - fp32[0, :, :2])) < 8  # centres, input pixels
+
+
+def _outputs(fp32: Path, int8: Path, imgsz: int) -> tuple[np.ndarray, np.ndarray]:
+    """Both models' outputs on the first KITTI fixture frame, letterboxed at imgsz."""
     import cv2
 
     from monodist.preprocess import letterbox
 
-    x, _ = letterbox(cv2.imread(str(KITTI_IMAGES[0])), 640)
-    (fp32,) = _session(exported.path).run(["output"], {"images": x})
-    (int8,) = _session(report.path).run(["output"], {"images": x})
-    assert int8.shape == fp32.shape
-    # loosely close: every column (box, objectness, classes) strongly correlated with fp32
-    corr = [np.corrcoef(fp32[0, :, c], int8[0, :, c])[0, 1] for c in range(fp32.shape[-1])]
-    assert min(corr) > 0.6, corr
-    assert np.median(np.abs(int8[0, :, :2] - fp32[0, :, :2])) < 8  # centres, input pixels
+    x, _ = letterbox(cv2.imread(str(KITTI_IMAGES[0])), imgsz)
+    (a,), (b,) = (_session(path).run(["output"], {"images": x}) for path in (fp32, int8))
+    return a, b
+
+
+def _column_correlations(fp32: np.ndarray, int8: np.ndarray) -> list[float]:
+    return [np.corrcoef(fp32[0, :, c], int8[0, :, c])[0, 1] for c in range(fp32.shape[-1])]
 
 
 def test_int8_mse_ranges_reach_the_graph(exported: ExportReport, tmp_path: Path) -> None:
     """calibration="mse": each convolution's output, which only its LeakyReLU reads, gets a
     lopsided range (percentile ranges there are symmetric: zero point ~128)."""
 
-    def pre_activation_zero_points(calibration: str) -> list[int]:
-        report = quantize_int8(
+    def quantised(calibration: str) -> Path:
+        return quantize_int8(
             exported.path, tmp_path / f"{calibration}.onnx", KITTI_IMAGES, imgsz=320,
             timing_runs=1, calibration=calibration, bias_correction=False,
-        )  # fmt: skip
-        graph = onnx.load(str(report.path))
+        ).path  # fmt: skip
+
+    def pre_activation_zero_points(path: Path) -> list[int]:
+        graph = onnx.load(str(path))
         stored = {t.name: onnx.numpy_helper.to_array(t) for t in graph.graph.initializer}
         return [
             int(stored[n.input[2]])
@@ -125,18 +136,12 @@ def test_int8_mse_ranges_reach_the_graph(exported: ExportReport, tmp_path: Path)
             if n.op_type == "QuantizeLinear" and n.input[0].endswith("/conv/Conv_output_0")
         ]
 
-    mse, percentile = pre_activation_zero_points("mse"), pre_activation_zero_points("percentile")
+    mse_model = quantised("mse")
+    mse = pre_activation_zero_points(mse_model)
+    percentile = pre_activation_zero_points(quantised("percentile"))
     assert len(mse) == len(percentile) > 40
     assert np.median(mse) < np.median(percentile) - 5
-    report_path = tmp_path / "mse.onnx"
-    import cv2
-
-    from monodist.preprocess import letterbox
-
-    x, _ = letterbox(cv2.imread(str(KITTI_IMAGES[0])), 320)
-    (fp32,) = _session(exported.path).run(["output"], {"images": x})
-    (int8,) = _session(report_path).run(["output"], {"images": x})
-    corr = [np.corrcoef(fp32[0, :, c], int8[0, :, c])[0, 1] for c in range(fp32.shape[-1])]
+    corr = _column_correlations(*_outputs(exported.path, mse_model, 320))
     assert min(corr) > 0.6, corr
 
 
