@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from monodist.train.trainer import TrainConfig, train
+from monodist.train.trainer import FREEZABLE, TrainConfig, train
 
 
 def main() -> None:
@@ -36,7 +36,7 @@ def main() -> None:
         help="whole frames only: a closing stage at the validation's frame layout",
     )  # fmt: skip
     parser.add_argument(
-        "--freeze", action="append", default=[], choices=["backbone", "neck"],
+        "--freeze", action="append", default=[], choices=FREEZABLE,
         help="keep this part of the --init model as it is (repeatable)",
     )  # fmt: skip
     args = parser.parse_args()
