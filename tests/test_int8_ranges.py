@@ -7,6 +7,7 @@ import onnx
 from onnx import TensorProto, helper
 
 from monodist.train.int8_ranges import (
+    FRACTIONS,
     _leaky,
     _uint8_rounded,
     leaky_slopes,
@@ -40,6 +41,17 @@ def test_before_a_leaky_relu_the_negative_side_is_cut_harder() -> None:
     assert -lo < 0.8 * hi
     assert abs(plain_lo + plain_hi) < 0.2 * plain_hi  # without the activation: symmetric
     assert _error(values, lo, hi, 0.1) < _error(values, plain_lo, plain_hi, 0.1)
+
+
+def test_the_histogram_picks_a_range_as_good_as_every_value_would() -> None:
+    # a heavy-tailed pre-activation: the histogram's centres stand in for the values
+    rng = np.random.default_rng(2)
+    values = np.concatenate([rng.normal(0, 1, 40_000), rng.standard_t(2, 2_000) * 3])
+    values = values.astype(np.float32)
+    lo0, hi0 = float(values.min()), float(values.max())
+    for slope in (None, 0.1):
+        exact = min(_error(values, lo0 * a, hi0 * b, slope) for a in FRACTIONS for b in FRACTIONS)
+        assert _error(values, *mse_range(values, slope), slope) <= 1.001 * exact
 
 
 def _float_graph() -> onnx.ModelProto:

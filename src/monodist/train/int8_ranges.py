@@ -23,6 +23,7 @@ import numpy as np
 # candidate range ends, as fractions of the sampled extremes
 FRACTIONS = np.linspace(0.3, 1.0, 15)
 SAMPLES_PER_FRAME = 4000
+HISTOGRAM_BINS = 4096  # over the sampled extremes: ~5 bins to the finest candidate step
 
 
 def quantised_activations(model: Any) -> list[str]:
@@ -64,18 +65,28 @@ def _leaky(x: np.ndarray, slope: float) -> np.ndarray:
 def mse_range(values: np.ndarray, slope: float | None = None) -> tuple[float, float]:
     """The (lo, hi) among fractions of the extremes with the least squared rounding error.
 
-    With `slope`, the error is that of LeakyReLU(rounded) against LeakyReLU(value).
+    With `slope`, the error is that of LeakyReLU(rounded) against LeakyReLU(value). The error
+    is summed over a fine histogram of the values (HISTOGRAM_BINS, each bin at its centre)
+    rather than over every value: 225 candidate ranges times ~10^6 samples took a second a
+    tensor; the histogram takes milliseconds and picked the same range, or one within 0.05 %
+    of its error, on the shipped detector's tensors.
     """
     values = np.asarray(values, np.float32).ravel()
     lo0, hi0 = min(float(values.min()), 0.0), max(float(values.max()), 0.0)
-    target = values if slope is None else _leaky(values, slope)
+    if hi0 <= lo0:
+        return lo0, hi0
+    counts, edges = np.histogram(values, bins=HISTOGRAM_BINS, range=(lo0, hi0))
+    used = counts > 0
+    centres = ((edges[:-1] + edges[1:]) * 0.5)[used]
+    weight = counts[used].astype(np.float64)
+    target = centres if slope is None else _leaky(centres, slope)
     best, best_error = (lo0, hi0), np.inf
     for a in FRACTIONS:
         for b in FRACTIONS:
-            rounded = _uint8_rounded(values, lo0 * a, hi0 * b)
+            rounded = _uint8_rounded(centres, lo0 * a, hi0 * b)
             if slope is not None:
                 rounded = _leaky(rounded, slope)
-            error = float(np.mean((rounded - target) ** 2))
+            error = float(np.dot(weight, (rounded - target) ** 2))
             if error < best_error:
                 best, best_error = (lo0 * a, hi0 * b), error
     return best
