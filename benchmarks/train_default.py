@@ -30,6 +30,10 @@ def main() -> None:
     parser.add_argument("--lr0", type=float, default=0.01, help="peak learning rate")
     parser.add_argument("--warmup-epochs", type=float, default=1.0)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--imgsz", type=int, default=640,
+        help="input size as `detect --imgsz` takes it (640: KITTI at 736x224, 16:9 at 672x384)",
+    )  # fmt: skip
     parser.add_argument("--resume", action="store_true")
     parser.add_argument(
         "--no-mosaic", action="store_true",
@@ -49,7 +53,7 @@ def main() -> None:
         arch="cbam-yolov7-tiny",
         epochs=args.epochs,
         batch=8,
-        imgsz=640,
+        imgsz=args.imgsz,
         init=args.init,
         resume=args.resume,
         mosaic=not args.no_mosaic,
