@@ -52,6 +52,7 @@ def test_the_histogram_picks_a_range_as_good_as_every_value_would() -> None:
     for slope in (None, 0.1):
         exact = min(_error(values, lo0 * a, hi0 * b, slope) for a in FRACTIONS for b in FRACTIONS)
         assert _error(values, *mse_range(values, slope), slope) <= 1.001 * exact
+    assert mse_range(np.zeros(100, np.float32)) == (0.0, 0.0)  # a dead channel's tensor
 
 
 def _float_graph() -> onnx.ModelProto:
