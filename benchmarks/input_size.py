@@ -3,11 +3,11 @@
 One model at several `--imgsz` on labelled KITTI frames (the by-drive validation frames): vehicle
 AP50 / AP70 by the code of `monodist eval`; the share of labelled vehicles found at IoU 0.5 /
 0.7 in four height bands (score >= 0.25, from the boxes of the AP: NMS at IoU 0.6, where
-`detect` uses 0.45); the boxes that overlap no label (IoU < 0.3, DontCare included), nearly all false;
-and the detector's time per frame (letterbox, model and NMS). `--two-pass N` adds a row that
-runs the default input and input N and keeps N's boxes under `--small` px only (class-aware NMS
-over both): each size from the input that boxes it best. models/README.md ("Where AP70 is
-lost") has the figures.
+`detect` uses 0.45); the boxes that overlap no label (IoU < 0.3, DontCare included), nearly
+all false; and the detector's time per frame (letterbox, model and NMS). `--two-pass N` adds a
+row that runs the smallest `--imgsz` and input N and keeps N's boxes under `--small` px only
+(class-aware NMS over both): each size from the input that boxes it best. models/README.md
+("Where AP70 is lost") has the figures.
 
 Usage: python benchmarks/input_size.py --data VAL/object [--model M] [--imgsz 640 --imgsz 1248]
            [--two-pass 1248 --small 45] [--threads 2]
@@ -31,7 +31,7 @@ from monodist.postprocess import batched_nms, box_iou
 from monodist.preprocess import letterbox_shape
 
 VEHICLES = ("Car", "Van", "Truck")
-HEIGHTS = (0.0, 25.0, 40.0, 80.0, np.inf)  # px, KITTI's easy/moderate cut at 25 and 40
+HEIGHTS = (0.0, 25.0, 40.0, 80.0, np.inf)  # px; KITTI's moderate and easy minima: 25, 40
 SCORE = 0.25  # what detect keeps by default
 
 
@@ -69,7 +69,7 @@ def two_pass(plain: Detections, large: Detections, small: float) -> Detections:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, required=True, help="KITTI object folder")
+    parser.add_argument("--data", type=Path, required=True, help="KITTI object or tracking folder")
     parser.add_argument("--model", type=Path, default=None)
     parser.add_argument("--imgsz", type=int, action="append", help="repeatable; default 640, 1248")
     parser.add_argument("--two-pass", type=int, default=None, help="second input size")
