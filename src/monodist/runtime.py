@@ -8,6 +8,7 @@ onnxruntime in monodist goes through `import_onnxruntime()`.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from types import ModuleType
 from typing import Any
 
@@ -41,3 +42,26 @@ def session_options(ort: ModuleType, threads: int | None = None) -> Any:
         options.intra_op_num_threads = threads
     options.log_severity_level = 3  # errors only; what matters is raised by the caller
     return options
+
+
+def probe_session(model: Any, tensors: Iterable[str]) -> Any:
+    """A CPU session of `model` (an `onnx.ModelProto`, left unchanged) that also returns the
+    float tensors `tensors` from inside the graph, for calibrating on their values.
+
+    Graph optimisation is off, so that every named tensor still exists as the graph has it.
+    """
+    import onnx
+
+    ort = import_onnxruntime()
+    probe = onnx.ModelProto()
+    probe.CopyFrom(model)
+    present = {o.name for o in probe.graph.output}
+    for name in dict.fromkeys(tensors):
+        if name not in present:
+            value = onnx.helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None)
+            probe.graph.output.append(value)
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    return ort.InferenceSession(
+        probe.SerializeToString(), options, providers=["CPUExecutionProvider"]
+    )

@@ -42,10 +42,9 @@ def correct_biases(
     nodes that stay float. Convs without a bias or with groups are left alone. Returns how many
     biases were corrected.
     """
-    import onnx
-    from onnx import helper, numpy_helper
+    from onnx import numpy_helper
 
-    from monodist.runtime import import_onnxruntime
+    from monodist.runtime import probe_session
 
     weights = {t.name: t for t in model.graph.initializer}
     skipped = set(skip)
@@ -62,29 +61,15 @@ def correct_biases(
     if not convs:
         return 0
 
-    # The float model with every conv input as an extra output, run without further graph
-    # optimisation so that those tensors still exist.
-    probe = onnx.ModelProto()
-    probe.CopyFrom(model)
-    outputs = {o.name for o in probe.graph.output}
-    wanted = dict.fromkeys(node.input[0] for node in convs)  # each conv input once, in order
-    for name in wanted:
-        if name not in outputs:
-            value = helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None)
-            probe.graph.output.append(value)
-    ort = import_onnxruntime()
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    session = ort.InferenceSession(
-        probe.SerializeToString(), options, providers=["CPUExecutionProvider"]
-    )
-    names = [o.name for o in session.get_outputs()]
+    # the float model with every conv input as an extra output, each once, in order
+    wanted = list(dict.fromkeys(node.input[0] for node in convs))
+    session = probe_session(model, wanted)
     sums: dict[str, np.ndarray] = {}
     count = 0
     for x in inputs:
-        for name, value in zip(names, session.run(None, {"images": x}), strict=True):
-            if name in wanted:  # per-channel mean over the frame: (C,)
-                sums[name] = sums.get(name, 0.0) + value.mean(axis=(0, 2, 3), dtype=np.float64)
+        for name, value in zip(wanted, session.run(wanted, {"images": x}), strict=True):
+            # per-channel mean over the frame: (C,)
+            sums[name] = sums.get(name, 0.0) + value.mean(axis=(0, 2, 3), dtype=np.float64)
         count += 1
     if count == 0:
         return 0

@@ -100,18 +100,9 @@ def mse_ranges(
     The values are a random sample of each tensor on every calibration input, with its
     extremes (they set the candidate ranges).
     """
-    import onnx
+    from monodist.runtime import probe_session
 
-    from monodist.runtime import import_onnxruntime
-
-    ort = import_onnxruntime()
-    probe = onnx.ModelProto()
-    probe.CopyFrom(fp32)
-    present = {o.name for o in probe.graph.output}
-    for name in names:
-        if name not in present:
-            probe.graph.output.append(onnx.helper.make_empty_tensor_value_info(name))
-    session = ort.InferenceSession(probe.SerializeToString(), providers=["CPUExecutionProvider"])
+    session = probe_session(fp32, names)
     rng = np.random.default_rng(seed)
     samples: dict[str, list[np.ndarray]] = {name: [] for name in names}
     for x in inputs:
