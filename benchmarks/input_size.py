@@ -1,13 +1,13 @@
 """How the detector's input size trades AP50, AP70 and time, per labelled vehicle height.
 
 One model at several `--imgsz` on labelled KITTI frames (the by-drive validation frames): vehicle
-AP50 / AP70 by the code of `monodist eval`; the share of labelled vehicles found at IoU 0.5 /
-0.7 in four height bands (score >= 0.25, from the boxes of the AP: NMS at IoU 0.6, where
-`detect` uses 0.45); the boxes that overlap no label (IoU < 0.3, DontCare included), nearly
-all false; and the detector's time per frame (letterbox, model and NMS). `--two-pass N` adds a
-row that runs the smallest `--imgsz` and input N and keeps N's boxes under `--small` px only
-(class-aware NMS over both): each size from the input that boxes it best. models/README.md
-("Where AP70 is lost") has the figures.
+AP50 / AP70 by the code of `monodist eval`; the share of labelled vehicles matched at IoU 0.5 /
+0.7 (`monodist eval`'s one-to-one matching) in four height bands (score >= 0.25, from the
+boxes of the AP: NMS at IoU 0.6, where `detect` uses 0.45); the boxes that overlap no label
+(IoU < 0.3, DontCare included), nearly all false; and the detector's time per frame
+(letterbox, model and NMS). `--two-pass N` adds a row that runs the smallest `--imgsz` and
+input N and keeps N's boxes under `--small` px only (class-aware NMS over both): each size from
+the input that boxes it best. models/README.md ("Where AP70 is lost") has the figures.
 
 Usage: python benchmarks/input_size.py --data VAL/object [--model M] [--imgsz 640 --imgsz 1248]
            [--two-pass 1248 --small 45] [--threads 2]
@@ -26,7 +26,13 @@ import numpy as np
 from monodist import kitti
 from monodist.detections import Detections
 from monodist.detector import OnnxDetector, default_model_path
-from monodist.evaluate import AP_CONF, AP_NMS_IOU, detection_ap, model_class_groups
+from monodist.evaluate import (
+    AP_CONF,
+    AP_NMS_IOU,
+    detection_ap,
+    match_detections,
+    model_class_groups,
+)
 from monodist.postprocess import batched_nms, box_iou
 from monodist.preprocess import letterbox_shape
 
@@ -43,16 +49,14 @@ def found_by_height(
     total, loose, tight, stray = np.zeros(bands), np.zeros(bands), np.zeros(bands), 0
     vehicle_ids = model_class_groups(runs[0].names, ("vehicle",))["vehicle"] if runs else []
     for dets, frame in zip(runs, frames, strict=True):
-        boxes = dets.xyxy[(dets.score >= SCORE) & np.isin(dets.class_id, vehicle_ids)]
+        mine = dets[(dets.score >= SCORE) & np.isin(dets.class_id, vehicle_ids)]
         truth = np.array([o.bbox for o in frame.objects if o.type in VEHICLES]).reshape(-1, 4)
         labels = np.array([o.bbox for o in frame.objects]).reshape(-1, 4)  # DontCare too
-        for box in truth:
-            band = np.searchsorted(HEIGHTS, box[3] - box[1], side="right") - 1
-            total[band] += 1
-            best = box_iou(box, boxes).max() if len(boxes) else 0.0
-            loose[band] += best >= 0.5
-            tight[band] += best >= 0.7
-        for box in boxes:
+        band = np.searchsorted(HEIGHTS, truth[:, 3] - truth[:, 1], side="right") - 1
+        np.add.at(total, band, 1)
+        np.add.at(loose, band, match_detections(mine, truth, 0.5) >= 0)
+        np.add.at(tight, band, match_detections(mine, truth, 0.7) >= 0)
+        for box in mine.xyxy:
             stray += not len(labels) or box_iou(box, labels).max() < 0.3
     return total, loose, tight, stray
 
