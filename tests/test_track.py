@@ -262,6 +262,28 @@ def test_mot_metrics_by_hand() -> None:
     assert s["idf1"] == pytest.approx(2 * 4 / (7 + 7))
 
 
+def test_mot_metrics_excuse_tracks_on_dontcare_and_neighbours() -> None:
+    # One labelled car, tracked right; beside it a track on a DontCare region (a far car KITTI
+    # left unlabelled), one on a Van's label (a neighbour of Car), and one on nothing at all.
+    car, far, van, stray = [0, 0, 10, 10], [100, 0, 104, 4], [50, 0, 60, 10], [200, 0, 210, 9]
+    dontcare = np.array([[98, 0, 106, 8]])  # holds the whole far box
+    acc = MotAccumulator()
+    for _ in range(3):
+        acc.update(
+            [1], np.array([car]), [7, 8, 9, 10], np.array([car, far, van, stray]),
+            ignore_boxes=np.array([van]), ignore_regions=dontcare,
+        )  # fmt: skip
+    s = acc.summary()
+    assert (s["n_gt"], s["misses"], s["false_positives"], s["id_switches"]) == (3, 0, 3, 0)
+    assert s["mota"] == pytest.approx(0.0)
+    assert s["idf1"] == pytest.approx(2 * 3 / (3 + 6))  # 3 track boxes of the stray, 3 of 7
+    # a box only half inside the region, or a duplicate on the labelled car, is still counted
+    acc = MotAccumulator()
+    half = [102, 0, 112, 4]
+    acc.update([1], np.array([car]), [7, 8, 9], np.array([car, half, car]), None, dontcare)
+    assert acc.summary()["false_positives"] == 2
+
+
 # ---------------------------------------------------------------------------------------------
 # the noisy-label harness on the KITTI fixture, and eval on a tracking layout
 

@@ -118,11 +118,16 @@ def match_frame(
             labels[d] = IGNORED
     fp = labels == FP
     if fp.any() and len(ignore_regions):
-        box = np.asarray(xyxy, np.float64)[fp]
-        area = ((box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1])).clip(1e-12)
-        inside = _intersection(box, np.asarray(ignore_regions, np.float64)) / area[:, None]
+        inside = inside_fraction(np.asarray(xyxy)[fp], ignore_regions)
         labels[np.flatnonzero(fp)[(inside >= region_overlap).any(1)]] = IGNORED
     return labels
+
+
+def inside_fraction(xyxy: np.ndarray, regions: np.ndarray) -> np.ndarray:
+    """(D, K) share of each box's area that lies inside each region (KITTI's DontCare test)."""
+    box = np.asarray(xyxy, np.float64).reshape(-1, 4)
+    area = ((box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1])).clip(1e-12)
+    return _intersection(box, np.asarray(regions, np.float64).reshape(-1, 4)) / area[:, None]
 
 
 def average_precision(tp: np.ndarray, score: np.ndarray, n_gt: int) -> float:

@@ -259,7 +259,9 @@ def _evaluate_tracks(config: EvalConfig, layout: str, start: float) -> EvalResul
         for frame in seq_frames:
             number = int(frame.key.rsplit("/", 1)[1])
             ids, xyxy = tracks[seq].get(number, no_boxes)
-            tracking.add_tracks(frame.key, frame.objects, frame.track_ids or (), ids, xyxy)
+            tracking.add_tracks(
+                frame.key, frame.objects, frame.track_ids or (), ids, xyxy, frame.objects
+            )
     return EvalResult(
         config=config,
         layout=layout,
@@ -460,7 +462,9 @@ def evaluate(
             samples.add(targets, {name: r[matched[scored]] for name, r in results.items()})
         if tracking is not None:
             track_ids = [frame.track_ids[i] for i in keep] if frame.track_ids else []
-            tracking.add(frame.key, labelled, track_ids, results[config.distance], matched)
+            tracking.add(
+                frame.key, labelled, track_ids, results[config.distance], matched, frame.objects
+            )
     detection = None if config.gt_boxes else detection_ap(all_dets, all_objects, groups)
     return EvalResult(
         config=config,

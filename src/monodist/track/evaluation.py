@@ -4,7 +4,9 @@ Frames arrive in order, sequence by sequence; each sequence gets a fresh tracker
 frame's detections (or its labelled boxes with `--gt-boxes`) at frame / fps seconds. Scored:
 
 - `tracking`: MOTA, IDF1 and ID switches per class and for the vehicle group (monodist.track.
-  metrics, IoU 0.5), labelled tracks against the confirmed tracks of that class;
+  metrics, IoU 0.5), labelled tracks against the confirmed tracks of that class; a track's box
+  on a DontCare region or on a neighbouring class's label (a Van for Car) is not scored, as
+  in the KITTI devkit and in the detection AP;
 - `distance_smoothed`: the tracks' smoothed depth on the boxes matched to a labelled object
   (IoU >= 0.5) that belong to a confirmed track, against the label's z, in the shape of
   `distance`; the per-frame depth of the same boxes is kept for comparison;
@@ -24,7 +26,7 @@ from monodist import kitti
 from monodist.depth.metrics import binned_metrics
 from monodist.detections import Detections
 from monodist.distance import kitti_class
-from monodist.evaluate import group_members
+from monodist.evaluate import NEIGHBOURS, group_members
 from monodist.track.metrics import MotAccumulator
 from monodist.track.stage import TrackingOptions, TrackingStage
 
@@ -57,9 +59,11 @@ class TrackingEvaluation:
         track_ids: Sequence[int],
         dets: Detections,
         matched: np.ndarray,
+        objects: Sequence[kitti.KittiObject] = (),
     ) -> Detections:
         """One frame: its labelled objects (with their track ids), the detections with distances,
-        and matched[i], the detection of labelled object i (-1: none). Returns the tracked
+        and matched[i], the detection of labelled object i (-1: none); objects: all the
+        frame's labels, DontCare included (what excuses a track's box). Returns the tracked
         detections."""
         seq, number = key.rsplit("/", 1)
         frame = int(number)
@@ -81,6 +85,7 @@ class TrackingEvaluation:
                 np.array([labelled[i].bbox for i in gt]).reshape(-1, 4),
                 [(seq, int(tid[j])) for j in hyp],
                 out.xyxy[hyp],
+                *_ignored(objects, group),
             )
         smooth = out.data["depth_smooth_m"]
         closing = out.data["closing_speed_mps"]
@@ -106,9 +111,11 @@ class TrackingEvaluation:
         track_ids: Sequence[int],
         hyp_ids: np.ndarray,
         hyp_xyxy: np.ndarray,
+        objects: Sequence[kitti.KittiObject] = (),
     ) -> None:
         """One frame of a tracker's own output (a MOT file: ids and boxes, no class and no
-        distance): MOTA / IDF1 for every group, each scored against all the boxes."""
+        distance): MOTA / IDF1 for every group, each scored against all the boxes; objects
+        as in `add`."""
         seq = key.rsplit("/", 1)[0]
         for group in self.groups:
             members = group_members(group)
@@ -118,6 +125,7 @@ class TrackingEvaluation:
                 np.array([labelled[i].bbox for i in gt]).reshape(-1, 4),
                 [(seq, int(t)) for t in hyp_ids],
                 hyp_xyxy,
+                *_ignored(objects, group),
             )
 
     def _select(self, group: str, table: list) -> np.ndarray:
@@ -156,3 +164,13 @@ class TrackingEvaluation:
             "distance_smoothed": {g: self.depth_metrics(g) for g in self.groups},
             "closing_speed": {g: self.speed_metrics(g) for g in self.groups},
         }
+
+
+def _ignored(objects: Sequence[kitti.KittiObject], group: str) -> tuple[np.ndarray, np.ndarray]:
+    """(neighbouring-class label boxes, DontCare boxes) of a frame for one group's scoring."""
+    neighbours = NEIGHBOURS.get(group, ())
+
+    def boxes(keep) -> np.ndarray:
+        return np.array([o.bbox for o in objects if keep(o.type)], np.float32).reshape(-1, 4)
+
+    return boxes(lambda t: t in neighbours), boxes(lambda t: t == "DontCare")

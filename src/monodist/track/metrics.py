@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from monodist.ap import box_iou
+from monodist.ap import box_iou, inside_fraction
 
 
 @dataclass
@@ -46,18 +46,17 @@ class MotAccumulator:
         gt_xyxy: np.ndarray,
         hyp_ids: list,
         hyp_xyxy: np.ndarray,
+        ignore_boxes: np.ndarray | None = None,
+        ignore_regions: np.ndarray | None = None,
     ) -> None:
+        """One frame. A hypothesis left unmatched is no false positive, and counts nowhere, if
+        it overlaps one of `ignore_boxes` (labels of a neighbouring class, a Van for Car) by
+        the IoU threshold or lies half inside one of `ignore_regions` (DontCare): the rules
+        of the KITTI devkit and of `monodist.ap`, so that a tracked far car that KITTI left
+        unlabelled is not scored as a false track."""
         gt_ids, hyp_ids = list(gt_ids), list(hyp_ids)
         iou = box_iou(gt_xyxy, hyp_xyxy) if gt_ids and hyp_ids else np.zeros((len(gt_ids), 0))
         ok = iou >= self.iou_threshold
-        self.n_gt += len(gt_ids)
-        self.n_hyp += len(hyp_ids)
-        for g in gt_ids:
-            self._gt_len[g] += 1
-        for h in hyp_ids:
-            self._hyp_len[h] += 1
-        for i, j in zip(*np.nonzero(ok), strict=True):
-            self._overlap[(gt_ids[i], hyp_ids[j])] += 1
 
         pairs: dict[int, int] = {}  # gt row -> hyp column
         hyp_col = {h: j for j, h in enumerate(hyp_ids)}
@@ -73,6 +72,17 @@ class MotAccumulator:
             for r, c in zip(rows, cols, strict=True):
                 if sub[r, c] >= self.iou_threshold:
                     pairs[free_g[r]] = free_h[c]
+        ignored = self._ignored(hyp_xyxy, ok, set(pairs.values()), ignore_boxes, ignore_regions)
+
+        self.n_gt += len(gt_ids)
+        self.n_hyp += len(hyp_ids) - len(ignored)
+        for g in gt_ids:
+            self._gt_len[g] += 1
+        for j, h in enumerate(hyp_ids):
+            if j not in ignored:
+                self._hyp_len[h] += 1
+        for i, j in zip(*np.nonzero(ok), strict=True):
+            self._overlap[(gt_ids[i], hyp_ids[j])] += 1
         for i, j in pairs.items():
             g, h = gt_ids[i], hyp_ids[j]
             if g in self._last_match and self._last_match[g] != h:
@@ -80,7 +90,28 @@ class MotAccumulator:
             self._last_match[g] = h
         self.matches += len(pairs)
         self.misses += len(gt_ids) - len(pairs)
-        self.false_positives += len(hyp_ids) - len(pairs)
+        self.false_positives += len(hyp_ids) - len(pairs) - len(ignored)
+
+    def _ignored(
+        self,
+        hyp_xyxy: np.ndarray,
+        ok: np.ndarray,
+        paired: set[int],
+        ignore_boxes: np.ndarray | None,
+        ignore_regions: np.ndarray | None,
+    ) -> set[int]:
+        """Columns of the hypotheses that overlap no labelled box and an ignored one."""
+        hyp_xyxy = np.asarray(hyp_xyxy, np.float64).reshape(-1, 4)
+        alone = ~ok.any(0) if ok.size else np.ones(len(hyp_xyxy), bool)
+        alone[list(paired)] = False
+        if not alone.any():
+            return set()
+        excused = np.zeros(len(hyp_xyxy), bool)
+        if ignore_boxes is not None and len(ignore_boxes):
+            excused |= (box_iou(ignore_boxes, hyp_xyxy) >= self.iou_threshold).any(0)
+        if ignore_regions is not None and len(ignore_regions):
+            excused |= (inside_fraction(hyp_xyxy, ignore_regions) >= 0.5).any(1)
+        return set(np.flatnonzero(alone & excused).tolist())
 
     def idf1(self) -> float:
         if self.n_gt + self.n_hyp == 0:
