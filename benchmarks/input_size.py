@@ -4,10 +4,11 @@ One model at several `--imgsz` on labelled KITTI frames (the by-drive validation
 AP50 / AP70 by the code of `monodist eval`; the share of labelled vehicles matched at IoU 0.5 /
 0.7 (`monodist eval`'s one-to-one matching) in four height bands (score >= 0.25, from the
 boxes of the AP: NMS at IoU 0.6, where `detect` uses 0.45); the boxes that overlap no label
-(IoU < 0.3, DontCare included), nearly all false; and the detector's time per frame
-(letterbox, model and NMS). `--two-pass N` adds a row that runs the smallest `--imgsz` and
-input N and keeps N's boxes under `--small` px only (class-aware NMS over both): each size from
-the input that boxes it best. models/README.md ("Where AP70 is lost") has the figures.
+(IoU < 0.3) and lie not half inside a DontCare region (the AP's rule), nearly all false; and
+the detector's time per frame (letterbox, model and NMS). `--two-pass N` adds a row that runs
+the smallest `--imgsz` and input N and keeps N's boxes under `--small` px only (class-aware NMS
+over both): each size from the input that boxes it best. models/README.md ("Where AP70 is
+lost") has the figures.
 
 Usage: python benchmarks/input_size.py --data VAL/object [--model M] [--imgsz 640 --imgsz 1248]
            [--two-pass 1248 --small 45] [--threads 2]
@@ -24,6 +25,7 @@ import cv2
 import numpy as np
 
 from monodist import kitti
+from monodist.ap import box_iou, inside_fraction
 from monodist.detections import Detections
 from monodist.detector import OnnxDetector, default_model_path
 from monodist.evaluate import (
@@ -33,7 +35,7 @@ from monodist.evaluate import (
     match_detections,
     model_class_groups,
 )
-from monodist.postprocess import batched_nms, box_iou
+from monodist.postprocess import batched_nms
 from monodist.preprocess import letterbox_shape
 
 VEHICLES = ("Car", "Van", "Truck")
@@ -52,12 +54,14 @@ def found_by_height(
         mine = dets[(dets.score >= SCORE) & np.isin(dets.class_id, vehicle_ids)]
         truth = np.array([o.bbox for o in frame.objects if o.type in VEHICLES]).reshape(-1, 4)
         labels = np.array([o.bbox for o in frame.objects]).reshape(-1, 4)  # DontCare too
+        regions = np.array([o.bbox for o in frame.objects if o.type == "DontCare"]).reshape(-1, 4)
         band = np.searchsorted(HEIGHTS, truth[:, 3] - truth[:, 1], side="right") - 1
         np.add.at(total, band, 1)
         np.add.at(loose, band, match_detections(mine, truth, 0.5) >= 0)
         np.add.at(tight, band, match_detections(mine, truth, 0.7) >= 0)
-        for box in mine.xyxy:
-            stray += not len(labels) or box_iou(box, labels).max() < 0.3
+        near = box_iou(mine.xyxy, labels).max(1) >= 0.3 if len(labels) else np.zeros(len(mine))
+        inside = (inside_fraction(mine.xyxy, regions) >= 0.5).any(1)
+        stray += int((~near & ~inside).sum())
     return total, loose, tight, stray
 
 
