@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from typer.testing import CliRunner, Result
 
 from monodist import kitti
 from monodist.camera import load_calib
@@ -327,8 +327,9 @@ def test_config_needs_one_mode() -> None:
         EvalConfig(FIXTURE)
 
 
-def test_tracking_layout_with_images_and_a_model(tmp_path: Path) -> None:
-    """The fake model finds the same Car and Van in each of 4 frames: one track each."""
+def _fake_model_tracking_run(tmp_path: Path, second: str) -> tuple[dict, Result]:
+    """4 frames labelled with a Car and, where the fake model finds its Van, a `second` label;
+    monodist eval of the fake model on them: (the JSON report, the CLI result)."""
     data = tmp_path / "tracking"
     (data / "image_02" / "0001").mkdir(parents=True)
     (data / "label_02").mkdir()
@@ -339,16 +340,31 @@ def test_tracking_layout_with_images_and_a_model(tmp_path: Path) -> None:
         image = data / "image_02" / "0001" / f"{k:06d}.png"
         cv2.imwrite(str(image), np.full((192, 640, 3), 90, np.uint8))
         lines.append(f"{k} 0 {label('Car', (240, 48, 400, 144), 20.0)}")
-        lines.append(f"{k} 1 {label('Van', (96, 96.0, 160, 134.4), 30.0)}")
+        lines.append(f"{k} 1 {label(second, (96, 96.0, 160, 134.4), 30.0)}")
     (data / "label_02" / "0001.txt").write_text("".join(lines))
     model = write_fake_model(tmp_path / "fake.onnx")
     out = tmp_path / "eval.json"
     result = eval_cli("--data", data, "--model", model, "--classes", "car,van", "--json", out)
     assert result.exit_code == 0, result.output
-    report = json.loads(out.read_text())
+    return json.loads(out.read_text()), result
+
+
+def test_tracking_layout_with_images_and_a_model(tmp_path: Path) -> None:
+    """The fake model finds the same Car and Van in each of 4 frames: one track each."""
+    report, result = _fake_model_tracking_run(tmp_path, "Van")
     assert report["detection"]["Car"]["ap50"] == 1.0
     car = report["tracking"]["Car"]
     assert car["id_switches"] == 0 and car["n_gt"] == 4
     assert car["mota"] == pytest.approx(0.75)  # the first frame's box has no confirmed track yet
     assert report["distance_smoothed"]["Car"]["all"]["n"] == 3
     assert "Tracking (labelled tracks" in result.stdout
+
+
+def test_tracking_does_not_score_a_track_on_a_dontcare_region(tmp_path: Path) -> None:
+    """The Van the fake model tracks lies on a DontCare region: not a false track (KITTI's rule,
+    and the AP's), so the vehicle group scores as its one labelled car."""
+    report, _ = _fake_model_tracking_run(tmp_path, "DontCare")
+    vehicle = report["tracking"]["vehicle"]
+    assert vehicle["n_gt"] == 4
+    assert vehicle["mota"] == pytest.approx(0.75)  # scored as a false track: 0.0
+    assert vehicle["idf1"] == pytest.approx(2 * 3 / (4 + 3))  # the car's 3 confirmed frames
