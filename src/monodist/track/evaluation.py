@@ -169,8 +169,9 @@ class TrackingEvaluation:
 def _ignored(objects: Sequence[kitti.KittiObject], group: str) -> tuple[np.ndarray, np.ndarray]:
     """(neighbouring-class label boxes, DontCare boxes) of a frame for one group's scoring."""
     neighbours = NEIGHBOURS.get(group, ())
-
-    def boxes(keep) -> np.ndarray:
-        return np.array([o.bbox for o in objects if keep(o.type)], np.float32).reshape(-1, 4)
-
-    return boxes(lambda t: t in neighbours), boxes(lambda t: t == "DontCare")
+    near = [o.bbox for o in objects if o.type in neighbours]
+    dontcare = [o.bbox for o in objects if o.type == "DontCare"]
+    return (
+        np.array(near, np.float32).reshape(-1, 4),
+        np.array(dontcare, np.float32).reshape(-1, 4),
+    )

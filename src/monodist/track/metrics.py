@@ -72,7 +72,7 @@ class MotAccumulator:
             for r, c in zip(rows, cols, strict=True):
                 if sub[r, c] >= self.iou_threshold:
                     pairs[free_g[r]] = free_h[c]
-        ignored = self._ignored(hyp_xyxy, ok, set(pairs.values()), ignore_boxes, ignore_regions)
+        ignored = self._ignored(hyp_xyxy, ok, ignore_boxes, ignore_regions)
 
         self.n_gt += len(gt_ids)
         self.n_hyp += len(hyp_ids) - len(ignored)
@@ -96,14 +96,13 @@ class MotAccumulator:
         self,
         hyp_xyxy: np.ndarray,
         ok: np.ndarray,
-        paired: set[int],
         ignore_boxes: np.ndarray | None,
         ignore_regions: np.ndarray | None,
     ) -> set[int]:
-        """Columns of the hypotheses that overlap no labelled box and an ignored one."""
+        """Columns of the hypotheses that overlap no labelled box (so none is matched) and an
+        ignored one."""
         hyp_xyxy = np.asarray(hyp_xyxy, np.float64).reshape(-1, 4)
         alone = ~ok.any(0) if ok.size else np.ones(len(hyp_xyxy), bool)
-        alone[list(paired)] = False
         if not alone.any():
             return set()
         excused = np.zeros(len(hyp_xyxy), bool)
