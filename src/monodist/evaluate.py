@@ -332,7 +332,9 @@ def model_class_groups(names: Sequence[str], groups: Sequence[str]) -> dict[str,
     return out
 
 
-def _ground_truth(objects: Sequence[kitti.KittiObject], group: str) -> GroundTruth:
+def ground_truth(objects: Sequence[kitti.KittiObject], group: str) -> GroundTruth:
+    """One frame's labels as one group's AP scores them: its members counted, neighbouring
+    classes ignored (NEIGHBOURS), DontCare boxes as ignore regions."""
     counted = group_members(group)
     neighbours = NEIGHBOURS.get(group, ())
     boxes = [o for o in objects if o.type in counted or o.type in neighbours]
@@ -362,7 +364,7 @@ def detection_ap(
         mine = [d[np.isin(d.class_id, ids[group])] for d in detections]
         # one class: every box of the group relabelled 0
         mine = [d.with_fields(class_id=np.zeros(len(d), np.int64), names=(group,)) for d in mine]
-        truths = [_ground_truth(objs, group) for objs in objects]
+        truths = [ground_truth(objs, group) for objs in objects]
         entry: dict[str, float | int | None] = {}
         for iou in AP_IOUS:
             result = evaluate_ap(mine, truths, (group,), iou_threshold=iou)

@@ -26,7 +26,7 @@ from monodist import kitti
 from monodist.depth.metrics import binned_metrics
 from monodist.detections import Detections
 from monodist.distance import kitti_class
-from monodist.evaluate import NEIGHBOURS, group_members
+from monodist.evaluate import ground_truth, group_members
 from monodist.track.metrics import MotAccumulator
 from monodist.track.stage import TrackingOptions, TrackingStage
 
@@ -167,11 +167,7 @@ class TrackingEvaluation:
 
 
 def _ignored(objects: Sequence[kitti.KittiObject], group: str) -> tuple[np.ndarray, np.ndarray]:
-    """(neighbouring-class label boxes, DontCare boxes) of a frame for one group's scoring."""
-    neighbours = NEIGHBOURS.get(group, ())
-    near = [o.bbox for o in objects if o.type in neighbours]
-    dontcare = [o.bbox for o in objects if o.type == "DontCare"]
-    return (
-        np.array(near, np.float32).reshape(-1, 4),
-        np.array(dontcare, np.float32).reshape(-1, 4),
-    )
+    """(neighbouring-class label boxes, DontCare boxes) of a frame: what the group's AP ignores
+    (`monodist.evaluate.ground_truth`), so tracks and boxes are excused alike."""
+    truth = ground_truth(objects, group)
+    return truth.xyxy[truth.ignore], truth.ignore_regions
