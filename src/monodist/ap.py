@@ -24,6 +24,7 @@ import numpy as np
 from monodist.detections import Detections
 
 TP, FP, IGNORED = 1, 0, -1
+REGION_OVERLAP = 0.5  # share of a box inside a DontCare region that excuses it (KITTI devkit)
 
 
 @dataclass(frozen=True)
@@ -99,7 +100,7 @@ def match_frame(
     truth_ignore: np.ndarray,
     ignore_regions: np.ndarray,
     iou_threshold: float = 0.5,
-    region_overlap: float = 0.5,
+    region_overlap: float = REGION_OVERLAP,
 ) -> np.ndarray:
     """Label each detection of one class in one frame TP (1), FP (0) or IGNORED (-1)."""
     labels = np.full(len(xyxy), FP, np.int64)
@@ -154,7 +155,7 @@ def evaluate_ap(
     truths: Sequence[GroundTruth],
     names: Sequence[str],
     iou_threshold: float = 0.5,
-    region_overlap: float = 0.5,
+    region_overlap: float = REGION_OVERLAP,
 ) -> APResult:
     """AP per class over frames; detections[i] and truths[i] belong to the same frame."""
     if len(detections) != len(truths):
