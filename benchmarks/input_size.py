@@ -25,13 +25,14 @@ import cv2
 import numpy as np
 
 from monodist import kitti
-from monodist.ap import box_iou, inside_fraction
+from monodist.ap import REGION_OVERLAP, box_iou, inside_fraction
 from monodist.detections import Detections
 from monodist.detector import OnnxDetector, default_model_path
 from monodist.evaluate import (
     AP_CONF,
     AP_NMS_IOU,
     detection_ap,
+    ground_truth,
     match_detections,
     model_class_groups,
 )
@@ -54,13 +55,13 @@ def found_by_height(
         mine = dets[(dets.score >= SCORE) & np.isin(dets.class_id, vehicle_ids)]
         truth = np.array([o.bbox for o in frame.objects if o.type in VEHICLES]).reshape(-1, 4)
         labels = np.array([o.bbox for o in frame.objects]).reshape(-1, 4)  # DontCare too
-        regions = np.array([o.bbox for o in frame.objects if o.type == "DontCare"]).reshape(-1, 4)
+        regions = ground_truth(frame.objects, "vehicle").ignore_regions  # DontCare, as the AP
         band = np.searchsorted(HEIGHTS, truth[:, 3] - truth[:, 1], side="right") - 1
         np.add.at(total, band, 1)
         np.add.at(loose, band, match_detections(mine, truth, 0.5) >= 0)
         np.add.at(tight, band, match_detections(mine, truth, 0.7) >= 0)
         near = box_iou(mine.xyxy, labels).max(1) >= 0.3 if len(labels) else np.zeros(len(mine))
-        inside = (inside_fraction(mine.xyxy, regions) >= 0.5).any(1)
+        inside = (inside_fraction(mine.xyxy, regions) >= REGION_OVERLAP).any(1)
         stray += int((~near & ~inside).sum())
     return total, loose, tight, stray
 
