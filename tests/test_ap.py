@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from monodist.ap import GroundTruth, average_precision, box_iou, evaluate_ap
+from monodist.ap import (
+    GroundTruth,
+    average_precision,
+    box_iou,
+    evaluate_ap,
+    resample_frames,
+    resampled_ap,
+)
 from monodist.detections import Detections
 
 NAMES = ("Car", "Pedestrian")
@@ -96,3 +103,37 @@ def test_ignored_truth_is_neither_missed_nor_a_false_positive() -> None:
 def test_wrong_class_does_not_match() -> None:
     result = evaluate_ap([dets([CAR_A], [0.9], [1])], [GroundTruth([CAR_A], [0])], NAMES)
     assert result.ap[0] == 0.0 and result.n_fp[1] == 1
+
+
+def _frames(rng: np.random.Generator, n: int) -> tuple[list[Detections], list[GroundTruth]]:
+    """n frames of one car class: two labelled cars, jittered detections and a stray box."""
+    detections, truths = [], []
+    for _ in range(n):
+        truth = np.array([CAR_A, CAR_B]) + rng.uniform(-50, 50, (2, 1))
+        boxes = np.concatenate([truth + rng.normal(0, 8, (2, 4)), [[700, 50, 760, 90]]])
+        detections.append(dets(boxes.tolist(), rng.uniform(0.1, 1, 3).tolist(), [0, 0, 0]))
+        truths.append(GroundTruth(truth, np.zeros(2)))
+    return detections, truths
+
+
+def test_resampled_ap_on_the_frames_themselves_is_the_ap() -> None:
+    detections, truths = _frames(np.random.default_rng(0), 12)
+    whole = evaluate_ap(detections, truths, NAMES[:1], iou_threshold=0.7).ap[0]
+    once = np.arange(12)[None]
+    assert resampled_ap(detections, truths, once, iou_threshold=0.7)[0] == pytest.approx(whole)
+    shuffled = np.random.default_rng(1).permutation(12)[None]  # the order of frames is no matter
+    assert resampled_ap(detections, truths, shuffled, iou_threshold=0.7)[0] == pytest.approx(whole)
+    samples = resampled_ap(detections, truths, resample_frames(12, 300), iou_threshold=0.7)
+    assert samples.shape == (300,) and samples.std() > 0
+    assert np.percentile(samples, 2.5) < whole < np.percentile(samples, 97.5)
+
+
+def test_resample_frames_draws_whole_blocks_of_consecutive_frames() -> None:
+    rows = resample_frames(23, 50, block=5, seed=3)
+    assert rows.shape == (50, 23) and rows.min() >= 0 and rows.max() <= 22
+    blocks = rows[:, :20].reshape(50, 4, 5)
+    assert (np.diff(blocks, axis=2) == 1).all()  # each block runs through consecutive frames
+    assert (resample_frames(23, 50, block=5, seed=3) == rows).all()  # same seed, same frames
+    assert resample_frames(4, 2, block=9).shape == (2, 4)  # a block longer than the sequence
+    with pytest.raises(ValueError):
+        resample_frames(0, 10)

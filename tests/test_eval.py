@@ -19,7 +19,13 @@ from monodist.depth.metrics import METRIC_KEYS
 from monodist.detections import Detections
 from monodist.distance import KITTI_HEIGHTS, pinhole
 from monodist.errors import MonodistError
-from monodist.evaluate import EvalConfig, detection_ap, evaluate, match_detections
+from monodist.evaluate import (
+    EvalConfig,
+    detection_ap,
+    evaluate,
+    match_detections,
+    resampled_detection_ap,
+)
 from test_pipeline import FAKE_NAMES, KITTI_CALIB, write_fake_model
 
 runner = CliRunner()
@@ -204,6 +210,23 @@ def test_vehicle_group_is_class_agnostic_and_van_is_not_a_car_miss() -> None:
     assert ap["vehicle"]["ap50"] == pytest.approx(0.5)  # one of two vehicles found
     assert ap["Car"]["n_gt"] == 0 and ap["Car"]["ap50"] is None  # a Van is not a missed Car
     assert ap["Truck"]["ap50"] == 0.0  # the truck itself was not found as a truck
+
+
+def test_resampled_vehicle_ap_follows_the_groups_rules() -> None:
+    objects = [
+        kitti.parse_label_line(label("Truck", (0, 0, 10, 10), 20), "x", 1),
+        kitti.parse_label_line(label("Van", (20, 0, 30, 10), 20), "x", 2),
+    ]
+    found = Detections(np.array([[0, 0, 10, 10]]), np.array([0.8]), np.array([0]), FAKE_NAMES)
+    empty = Detections(np.zeros((0, 4)), np.zeros(0), np.zeros(0, np.int64), FAKE_NAMES)
+    frames = [found, empty]  # frame 0: truck found, van missed; frame 1: the van missed again
+    labels = [objects, objects[1:]]
+    got = resampled_detection_ap(frames, labels, "vehicle", np.array([[0, 1], [0, 0], [1, 1]]))
+    # both frames: 1 of 3 found; frame 0 twice: 2 of 4; frame 1 twice: none of 2
+    np.testing.assert_allclose(got["ap50"], [1 / 3, 0.5, 0.0])
+    assert got["ap50"][0] == pytest.approx(
+        detection_ap(frames, labels, ("vehicle",))["vehicle"]["ap50"]
+    )
 
 
 def test_coco_model_names_map_to_kitti_classes() -> None:

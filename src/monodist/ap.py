@@ -194,3 +194,56 @@ def evaluate_ap(
         n_fp[c] = int((label == FP).sum())
         ap[c] = average_precision(label[kept] == TP, score[kept], int(n_gt[c]))
     return APResult(tuple(names), iou_threshold, ap, n_gt, n_tp, n_fp)
+
+
+def resample_frames(
+    n_frames: int, n_resamples: int = 2000, block: int = 1, seed: int = 0
+) -> np.ndarray:
+    """(n_resamples, n_frames) frame indices for a bootstrap of a per-frame metric.
+
+    block > 1 draws runs of `block` consecutive frames (a moving-block bootstrap): frames of a
+    video sequence are near-copies, and resampling them one by one would make the interval
+    too narrow. Pass the same indices to every model compared, so each resample scores the
+    same frames (a paired comparison, much tighter than two separate intervals).
+    """
+    if n_frames < 1 or n_resamples < 1 or block < 1:
+        raise ValueError("resample_frames needs at least one frame, resample and block frame")
+    block = min(block, n_frames)
+    rng = np.random.default_rng(seed)
+    n_blocks = -(-n_frames // block)  # ceil: whole blocks, cut to n_frames
+    starts = rng.integers(0, n_frames - block + 1, size=(n_resamples, n_blocks))
+    return (starts[:, :, None] + np.arange(block)).reshape(n_resamples, -1)[:, :n_frames]
+
+
+def resampled_ap(
+    detections: Sequence[Detections],
+    truths: Sequence[GroundTruth],
+    indices: np.ndarray,
+    iou_threshold: float = 0.5,
+    region_overlap: float = REGION_OVERLAP,
+) -> np.ndarray:
+    """(R,) AP of class 0 on each row of `indices` (resample_frames), NaN where a resample
+    holds no counted ground truth. Each frame is matched once; a resample only re-ranks."""
+    if len(detections) != len(truths):
+        raise ValueError(f"{len(detections)} detection frames but {len(truths)} truth frames")
+    labels, scores, n_gt = [], [], np.zeros(len(truths), np.int64)
+    for f, (det, truth) in enumerate(zip(detections, truths, strict=True)):
+        is_c, mine = truth.class_id == 0, det.class_id == 0
+        n_gt[f] = int((is_c & ~truth.ignore).sum())
+        label = match_frame(
+            det.xyxy[mine], det.score[mine], truth.xyxy[is_c], truth.ignore[is_c],
+            truth.ignore_regions, iou_threshold, region_overlap,
+        )  # fmt: skip
+        kept = label != IGNORED
+        labels.append(label[kept] == TP)
+        scores.append(det.score[mine][kept])
+    return np.array(
+        [
+            average_precision(
+                np.concatenate([labels[f] for f in row]),
+                np.concatenate([scores[f] for f in row]),
+                int(n_gt[row].sum()),
+            )
+            for row in np.asarray(indices)
+        ]
+    )

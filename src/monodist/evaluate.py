@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from monodist import __version__, kitti
-from monodist.ap import GroundTruth, box_iou, evaluate_ap
+from monodist.ap import GroundTruth, box_iou, evaluate_ap, resampled_ap
 from monodist.camera import Intrinsics, load_calib
 from monodist.depth.metrics import binned_metrics, reliability
 from monodist.detections import Detections
@@ -361,10 +361,7 @@ def detection_ap(
     ids = model_class_groups(names, groups)
     out: dict[str, dict[str, float | int | None]] = {}
     for group in groups:
-        mine = [d[np.isin(d.class_id, ids[group])] for d in detections]
-        # one class: every box of the group relabelled 0
-        mine = [d.with_fields(class_id=np.zeros(len(d), np.int64), names=(group,)) for d in mine]
-        truths = [ground_truth(objs, group) for objs in objects]
+        mine, truths = _one_class(detections, objects, group, ids[group])
         entry: dict[str, float | int | None] = {}
         for iou in AP_IOUS:
             result = evaluate_ap(mine, truths, (group,), iou_threshold=iou)
@@ -374,6 +371,36 @@ def detection_ap(
         entry["n_gt"] = int(result.n_gt[0])
         out[group] = entry
     return out
+
+
+def resampled_detection_ap(
+    detections: Sequence[Detections],
+    objects: Sequence[Sequence[kitti.KittiObject]],
+    group: str,
+    indices: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """{"ap50": (R,), "ap70": (R,)}: one group's AP, by detection_ap's rules, on each row of
+    frame indices (`monodist.ap.resample_frames`), for bootstrap intervals and paired
+    comparisons of detectors on the same frames (benchmarks/compare_detectors.py)."""
+    names = detections[0].names if detections else ()
+    ids = model_class_groups(names, (group,))[group]
+    mine, truths = _one_class(detections, objects, group, ids)
+    return {
+        f"ap{round(iou * 100)}": resampled_ap(mine, truths, indices, iou_threshold=iou)
+        for iou in AP_IOUS
+    }
+
+
+def _one_class(
+    detections: Sequence[Detections],
+    objects: Sequence[Sequence[kitti.KittiObject]],
+    group: str,
+    class_ids: np.ndarray,
+) -> tuple[list[Detections], list[GroundTruth]]:
+    """The group's boxes relabelled class 0 and its ground truth, frame by frame."""
+    mine = [d[np.isin(d.class_id, class_ids)] for d in detections]
+    mine = [d.with_fields(class_id=np.zeros(len(d), np.int64), names=(group,)) for d in mine]
+    return mine, [ground_truth(objs, group) for objs in objects]
 
 
 def evaluate(
