@@ -4,13 +4,15 @@ The validation drives hold 148 vehicles on 42 object frames and 266 on sequence 
 found or missed moves AP50 by about 0.007, so a 0.02 difference between two checkpoints can be
 chance. Each model runs once over each data set (at the AP thresholds of `monodist eval`); its
 vehicle AP50 / AP70 is then recomputed on bootstrap resamples of the frames, the same resamples
-for every model (`monodist.ap.resample_frames`). The table gives each model's AP with its 95 %
-interval and, paired, its difference from the first model (the reference) with the interval of
-that difference and the share of resamples in which it is ahead. Object frames are resampled
-one by one; a tracking sequence in blocks of `--block` consecutive frames, since neighbouring
-frames are near-copies. Frames of one raw drive are alike too (the 42 object frames come from
-five drives), so read the intervals as a lower bound of the noise, not a test that settles a
-close call.
+for every model (`monodist.ap.resample_frames`). The table gives each model's AP (on a
+tracking sequence also the MOTA of its Car tracks, as `monodist eval` scores them) with its
+95 % interval and, paired, its difference from the first model (the reference) with the
+interval of that difference and the share of resamples in which it is ahead. IDF1 matches
+whole tracks, so it has no per-frame share to resample and is left out. Object frames are
+resampled one by one; a tracking sequence in blocks of `--block` consecutive frames, since
+neighbouring frames are near-copies. Frames of one raw drive are alike too (the 42 object
+frames come from five drives), so read the intervals as a lower bound of the noise, not a test
+that settles a close call.
 
 Usage: python benchmarks/compare_detectors.py --data VAL/object --data VAL/tracking
            --model models/default.onnx --model OTHER.onnx [--imgsz 640] [--resamples 2000]
@@ -22,13 +24,21 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from monodist import kitti
 from monodist.ap import resample_frames
+from monodist.detections import Detections
 from monodist.detector import OnnxDetector
-from monodist.evaluate import AP_CONF, AP_NMS_IOU, detection_ap, resampled_detection_ap
+from monodist.evaluate import (
+    AP_CONF,
+    AP_NMS_IOU,
+    EvalConfig,
+    EvalResult,
+    detection_ap,
+    evaluate,
+    resampled_detection_ap,
+)
 
 GROUP = "vehicle"
 
@@ -39,38 +49,59 @@ def interval(samples: np.ndarray) -> str:
     return f"[{lo:+.3f}, {hi:+.3f}]" if lo < 0 else f"[{lo:.3f}, {hi:.3f}]"
 
 
+def scored(
+    model: Path, data: Path, imgsz: int | None, threads: int
+) -> tuple[list[Detections], EvalResult]:
+    """`monodist eval`'s own pass over `data` (its tracks too), keeping each frame's boxes."""
+    detector = OnnxDetector(model, imgsz=imgsz, conf=AP_CONF, iou=AP_NMS_IOU, threads=threads)
+    runs: list[Detections] = []
+
+    def recorded(image: np.ndarray) -> Detections:
+        runs.append(detector(image))
+        return runs[-1]
+
+    config = EvalConfig(data, model=model, imgsz=imgsz, threads=threads)
+    return runs, evaluate(config, detector=recorded)
+
+
 def compare(
     models: list[Path], data: Path, imgsz: int | None, resamples: int, block: int, threads: int
 ) -> None:
     frames = kitti.labelled_frames(data, need_images=True)
-    images = [cv2.imread(str(f.image)) for f in frames]
     objects = [f.objects for f in frames]
-    tracking = any(f.track_ids for f in frames)
+    tracking = kitti.find_layout(data) == "tracking"
     indices = resample_frames(len(frames), resamples, block if tracking else 1, seed=0)
     point, boot = {}, {}
     for model in models:
-        detector = OnnxDetector(model, imgsz=imgsz, conf=AP_CONF, iou=AP_NMS_IOU, threads=threads)
-        runs = [detector(image) for image in images]
-        point[model] = detection_ap(runs, objects, (GROUP,))[GROUP]
+        runs, result = scored(model, data, imgsz, threads)
+        assert len(runs) == len(frames), (len(runs), len(frames))
+        point[model] = dict(detection_ap(runs, objects, (GROUP,))[GROUP])
         boot[model] = resampled_detection_ap(runs, objects, GROUP, indices)
+        if tracking:  # MOTA of the Car tracks, as `monodist eval` reports it
+            acc = result.tracking.acc["Car"]
+            assert len(acc.frame_errors) == len(frames), (len(acc.frame_errors), len(frames))
+            point[model]["mota"] = acc.summary()["mota"]
+            boot[model]["mota"] = acc.resampled_mota(indices)
 
+    keys = ("ap50", "ap70", "mota") if tracking else ("ap50", "ap70")
+    titles = {"ap50": "AP50", "ap70": "AP70", "mota": "Car MOTA"}
     n_gt = point[models[0]]["n_gt"]
     how = f"blocks of {block} frames" if tracking else "frames one by one"
     print(f"\n{data}: {len(frames)} frames, {n_gt} {GROUP} boxes; {resamples} resamples, {how}")
-    print("| model | AP50 [95 %] | AP70 [95 %] | AP50 - reference [95 %], ahead | AP70 - reference "
-          "[95 %], ahead |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|")
+    header = [f"{titles[k]} [95 %]" for k in keys]
+    header += [f"{titles[k]} - reference [95 %], ahead" for k in keys]
+    print("| model | " + " | ".join(header) + " |")
+    print("|---|" + "---:|" * len(header))
     ref = models[0]
     for model in models:
-        cells = [f"{point[model][k]:.3f} {interval(boot[model][k])}" for k in ("ap50", "ap70")]
-        for k in ("ap50", "ap70"):
+        cells = [f"{point[model][k]:.3f} {interval(boot[model][k])}" for k in keys]
+        for k in keys:
             if model == ref:
                 cells.append("reference")
                 continue
             diff = boot[model][k] - boot[ref][k]
-            ahead = np.nanmean(diff > 0)
             delta = point[model][k] - point[ref][k]
-            cells.append(f"{delta:+.3f} {interval(diff)}, {ahead:.0%}")
+            cells.append(f"{delta:+.3f} {interval(diff)}, {np.nanmean(diff > 0):.0%}")
         print(f"| {model} | " + " | ".join(cells) + " |")
 
 

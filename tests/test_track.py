@@ -260,6 +260,10 @@ def test_mot_metrics_by_hand() -> None:
     assert s["mota"] == pytest.approx(1 - 4 / 7)
     # IDF1: best one-to-one trajectory assignment: 1 <-> 8 (3 frames), 2 <-> 7 (1 frame)
     assert s["idf1"] == pytest.approx(2 * 4 / (7 + 7))
+    # resampled by frame: the four frames; frames 3 and 4 twice (a miss and a false positive of
+    # 3 boxes, twice); frame 2 four times (its two switches on its two boxes, four times)
+    rows = np.array([[0, 1, 2, 3], [2, 3, 2, 3], [1, 1, 1, 1]])
+    np.testing.assert_allclose(acc.resampled_mota(rows), [1 - 4 / 7, 1 - 4 / 6, 1 - 8 / 8])
 
 
 def test_mot_metrics_excuse_tracks_on_dontcare_and_neighbours() -> None:

@@ -39,6 +39,8 @@ class MotAccumulator:
     _overlap: dict = field(default_factory=lambda: defaultdict(int))  # (gt, hyp) -> frames
     _gt_len: dict = field(default_factory=lambda: defaultdict(int))
     _hyp_len: dict = field(default_factory=lambda: defaultdict(int))
+    # per update: (labelled boxes, misses + false positives + switches), for resampled_mota
+    frame_errors: list = field(default_factory=list)
 
     def update(
         self,
@@ -55,6 +57,7 @@ class MotAccumulator:
         of the KITTI devkit and of `monodist.ap`, so that a tracked far car that KITTI left
         unlabelled is not scored as a false track."""
         gt_ids, hyp_ids = list(gt_ids), list(hyp_ids)
+        errors_before = self.misses + self.false_positives + self.switches
         iou = box_iou(gt_xyxy, hyp_xyxy) if gt_ids and hyp_ids else np.zeros((len(gt_ids), 0))
         ok = iou >= self.iou_threshold
 
@@ -91,6 +94,16 @@ class MotAccumulator:
         self.matches += len(pairs)
         self.misses += len(gt_ids) - len(pairs)
         self.false_positives += len(hyp_ids) - len(pairs) - len(ignored)
+        errors = self.misses + self.false_positives + self.switches - errors_before
+        self.frame_errors.append((len(gt_ids), errors))
+
+    def resampled_mota(self, indices: np.ndarray) -> np.ndarray:
+        """(R,) MOTA on each row of update indices (`monodist.ap.resample_frames`), NaN where a
+        row holds no labelled box: a bootstrap interval of MOTA from its per-frame errors.
+        IDF1 matches whole tracks over the sequence, so it has no per-frame share to resample."""
+        counts = np.array(self.frame_errors, np.int64).reshape(-1, 2)[np.asarray(indices)]
+        n_gt, errors = counts[..., 0].sum(-1), counts[..., 1].sum(-1)
+        return np.where(n_gt > 0, 1 - errors / np.maximum(n_gt, 1), np.nan)
 
     def _ignored(
         self,
