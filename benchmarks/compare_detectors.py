@@ -37,6 +37,7 @@ from monodist.evaluate import (
     EvalResult,
     detection_ap,
     evaluate,
+    interval95,
     resampled_detection_ap,
 )
 
@@ -45,7 +46,7 @@ GROUP = "vehicle"
 
 def interval(samples: np.ndarray) -> str:
     """'[lo, hi]': the central 95 % of the finite samples."""
-    lo, hi = np.nanpercentile(samples, [2.5, 97.5])
+    lo, hi = interval95(samples) or (np.nan, np.nan)
     return f"[{lo:+.3f}, {hi:+.3f}]" if lo < 0 else f"[{lo:.3f}, {hi:.3f}]"
 
 

@@ -350,7 +350,7 @@ def test_config_needs_one_mode() -> None:
         EvalConfig(FIXTURE)
 
 
-def _fake_model_tracking_run(tmp_path: Path, second: str) -> tuple[dict, Result]:
+def _fake_model_tracking_run(tmp_path: Path, second: str, *extra: str) -> tuple[dict, Result]:
     """4 frames labelled with a Car and, where the fake model finds its Van, a `second` label;
     monodist eval of the fake model on them: (the JSON report, the CLI result)."""
     data = tmp_path / "tracking"
@@ -367,7 +367,9 @@ def _fake_model_tracking_run(tmp_path: Path, second: str) -> tuple[dict, Result]
     (data / "label_02" / "0001.txt").write_text("".join(lines))
     model = write_fake_model(tmp_path / "fake.onnx")
     out = tmp_path / "eval.json"
-    result = eval_cli("--data", data, "--model", model, "--classes", "car,van", "--json", out)
+    result = eval_cli(
+        "--data", data, "--model", model, "--classes", "car,van", "--json", out, *extra
+    )  # fmt: skip
     assert result.exit_code == 0, result.output
     return json.loads(out.read_text()), result
 
@@ -381,6 +383,17 @@ def test_tracking_layout_with_images_and_a_model(tmp_path: Path) -> None:
     assert car["mota"] == pytest.approx(0.75)  # the first frame's box has no confirmed track yet
     assert report["distance_smoothed"]["Car"]["all"]["n"] == 3
     assert "Tracking (labelled tracks" in result.stdout
+    assert "ap50_interval" not in report["detection"]["Car"] and "mota_interval" not in car
+
+
+def test_intervals_resample_the_frames_in_blocks(tmp_path: Path) -> None:
+    """--intervals on a 4-frame sequence: a block of 10 frames holds the whole sequence, so
+    every resample is the sequence itself and the intervals shrink to the figures."""
+    report, result = _fake_model_tracking_run(tmp_path, "Van", "--intervals")
+    car = report["detection"]["Car"]
+    assert car["ap50_interval"] == [1.0, 1.0] and car["ap70_interval"] == [1.0, 1.0]
+    assert report["tracking"]["Car"]["mota_interval"] == pytest.approx([0.75, 0.75])
+    assert "AP50 95 %" in result.stdout and "MOTA 95 % (bootstrap" in result.stdout
 
 
 def test_tracking_does_not_score_a_track_on_a_dontcare_region(tmp_path: Path) -> None:

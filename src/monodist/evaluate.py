@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from monodist import __version__, kitti
-from monodist.ap import GroundTruth, box_iou, evaluate_ap, resampled_ap
+from monodist.ap import GroundTruth, box_iou, evaluate_ap, resample_frames, resampled_ap
 from monodist.camera import Intrinsics, load_calib
 from monodist.depth.metrics import binned_metrics, reliability
 from monodist.detections import Detections
@@ -55,6 +55,9 @@ VEHICLES = kitti.VEHICLES
 VEHICLE_GROUP = "vehicle"
 PRED_METHOD = "pred"  # the distances of --pred result files
 AP_IOUS: tuple[float, ...] = (0.5, 0.7)
+# --intervals: bootstrap resamples of the frames, and the frames a block of a tracking sequence
+# holds (neighbouring frames are near-copies: one by one, the interval would come out too narrow)
+RESAMPLES, SEQUENCE_BLOCK = 2000, 10
 MATCH_IOU = 0.5
 # Detector settings for AP: every box down to a low score, as AP needs the whole ranking.
 AP_CONF, AP_NMS_IOU = 0.001, 0.6
@@ -97,6 +100,7 @@ class EvalConfig:
     device: str = "cpu"  # where the model runs (monodist.detector: cpu, openvino, cuda, auto)
     track: bool = True  # tracking layout: also run the tracker and score it
     fps: float = 10.0  # frame rate of tracking sequences (KITTI: 10 Hz)
+    intervals: bool = False  # 95 % bootstrap intervals of AP and MOTA (resample_frames)
 
     def __post_init__(self) -> None:
         modes = (self.model, self.pred, self.pred_tracks)
@@ -373,6 +377,13 @@ def detection_ap(
     return out
 
 
+def interval95(samples: np.ndarray) -> list[float] | None:
+    """[lo, hi]: the central 95 % of a bootstrap's finite samples (None if there are none)."""
+    finite = np.asarray(samples, np.float64)
+    finite = finite[np.isfinite(finite)]
+    return [float(v) for v in np.percentile(finite, [2.5, 97.5])] if len(finite) else None
+
+
 def resampled_detection_ap(
     detections: Sequence[Detections],
     objects: Sequence[Sequence[kitti.KittiObject]],
@@ -495,6 +506,16 @@ def evaluate(
                 frame.key, labelled, track_ids, results[config.distance], matched, frame.objects
             )
     detection = None if config.gt_boxes else detection_ap(all_dets, all_objects, groups)
+    if config.intervals and frames:
+        block = SEQUENCE_BLOCK if layout == "tracking" else 1
+        indices = resample_frames(len(frames), RESAMPLES, block)
+        for group, entry in (detection or {}).items():
+            resampled = resampled_detection_ap(all_dets, all_objects, group, indices)
+            for key, draws in resampled.items():
+                entry[f"{key}_interval"] = None if entry[key] is None else interval95(draws)
+        if tracking is not None:
+            for group, acc in tracking.acc.items():
+                tracking.mota_intervals[group] = interval95(acc.resampled_mota(indices))
     return EvalResult(
         config=config,
         layout=layout,

@@ -73,17 +73,36 @@ def distance_table(result: EvalResult, euclidean: bool = False) -> str:
     return "\n".join(lines)
 
 
-def detection_table(detection: Mapping[str, Mapping[str, float | int | None]]) -> str:
+def _interval(bounds: object) -> str:
+    return f"[{bounds[0]:.3f}, {bounds[1]:.3f}]" if isinstance(bounds, list) else "-"
+
+
+def detection_table(detection: Mapping[str, Mapping]) -> str:
+    """AP per class, with the 95 % bootstrap intervals when `eval --intervals` computed them."""
+    intervals = any("ap50_interval" in entry for entry in detection.values())
+    header = f"{'class':<11}{'n_gt':>6}{'AP50':>8}{'AP70':>8}"
     lines = [
         "Detection AP (all-point interpolation, DontCare ignored)",
-        f"{'class':<11}{'n_gt':>6}{'AP50':>8}{'AP70':>8}",
+        header + (f"{'AP50 95 %':>18}{'AP70 95 %':>18}" if intervals else ""),
     ]
     for group, entry in detection.items():
-        lines.append(
+        line = (
             f"{group:<11}{entry['n_gt']:>6}{_fmt('ap', entry['ap50']):>8}"
             f"{_fmt('ap', entry['ap70']):>8}"
         )
+        if intervals:
+            line += f"{_interval(entry.get('ap50_interval')):>18}"
+            line += f"{_interval(entry.get('ap70_interval')):>18}"
+        lines.append(line)
+    if intervals:
+        lines.append(_INTERVALS_NOTE)
     return "\n".join(lines)
+
+
+_INTERVALS_NOTE = (
+    "95 %: bootstrap of the frames (2,000 resamples; sequences in blocks of 10 frames); "
+    "frames of one drive are alike, so chance moves AP at least this much"
+)
 
 
 def _methods_in_order(result: EvalResult) -> list[str]:
@@ -159,6 +178,9 @@ def tracking_table(result: EvalResult) -> str:
         "AbsRel: per-frame and smoothed depth of the same tracked boxes; speed RMSE in m/s "
         "against the labelled track's z differences"
     )
+    if t.mota_intervals:
+        shown = ", ".join(f"{g} {_interval(v)}" for g, v in t.mota_intervals.items())
+        lines.append(f"MOTA 95 % (bootstrap, blocks of 10 frames): {shown}")
     return "\n".join(lines)
 
 

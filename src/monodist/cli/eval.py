@@ -169,6 +169,16 @@ def eval_(
             "--json", help="Write the metrics as JSON.", dir_okay=False, rich_help_panel=OUTPUT
         ),
     ] = None,
+    intervals: Annotated[
+        bool,
+        typer.Option(
+            "--intervals",
+            help="Also give 95 % bootstrap intervals of AP and MOTA (2,000 resamples of the "
+            "frames, tracking sequences in blocks of 10): how far chance moves them on these "
+            "frames.",
+            rich_help_panel=OUTPUT,
+        ),
+    ] = False,
     plots: Annotated[
         Path | None,
         typer.Option(
@@ -215,6 +225,7 @@ def eval_(
             device=device_name,
             track=track,
             fps=fps,
+            intervals=intervals,
         )
         # the outputs checked before the frames run, and the report printed before they are
         # written: a path that fails at the end must not cost the evaluation

@@ -46,6 +46,7 @@ class TrackingEvaluation:
         self.max_depth_m = max_depth_m
         self.options = options or TrackingOptions()
         self.acc = {g: MotAccumulator() for g in self.groups}
+        self.mota_intervals: dict[str, list[float] | None] = {}  # set by eval --intervals
         self.rows: list[tuple[str, float, float, float]] = []  # class, z, per-frame, smoothed
         self.speeds: list[tuple[str, float, float, float]] = []  # class, true, predicted, z
         self._seq: str | None = None
@@ -159,6 +160,8 @@ class TrackingEvaluation:
                 "id_switches": s["id_switches"],
                 "n_gt": s["n_gt"],
             }
+            if group in self.mota_intervals:
+                tracking[group]["mota_interval"] = self.mota_intervals[group]
         return {
             "tracking": tracking,
             "distance_smoothed": {g: self.depth_metrics(g) for g in self.groups},
