@@ -33,6 +33,8 @@ from monodist.detector import OnnxDetector
 from monodist.evaluate import (
     AP_CONF,
     AP_NMS_IOU,
+    RESAMPLES,
+    SEQUENCE_BLOCK,
     EvalConfig,
     EvalResult,
     detection_ap,
@@ -113,8 +115,10 @@ def main() -> None:
     parser.add_argument("--model", type=Path, action="append", required=True,
                         help="an ONNX detector; repeatable, the first the reference")  # fmt: skip
     parser.add_argument("--imgsz", type=int, default=None)
-    parser.add_argument("--resamples", type=int, default=2000)
-    parser.add_argument("--block", type=int, default=10, help="frames a tracking block holds")
+    parser.add_argument("--resamples", type=int, default=RESAMPLES)
+    parser.add_argument(
+        "--block", type=int, default=SEQUENCE_BLOCK, help="frames a tracking block holds"
+    )
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     for data in args.data:

@@ -10,7 +10,14 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from monodist.depth.metrics import METRIC_KEYS
-from monodist.evaluate import PAPER_BIN_ABS_REL, PAPER_FIGURES, VEHICLE_GROUP, EvalResult
+from monodist.evaluate import (
+    PAPER_BIN_ABS_REL,
+    PAPER_FIGURES,
+    RESAMPLES,
+    SEQUENCE_BLOCK,
+    VEHICLE_GROUP,
+    EvalResult,
+)
 
 _HEADERS = {
     "abs_rel": "AbsRel",
@@ -100,8 +107,9 @@ def detection_table(detection: Mapping[str, Mapping]) -> str:
 
 
 _INTERVALS_NOTE = (
-    "95 %: bootstrap of the frames (2,000 resamples; sequences in blocks of 10 frames); "
-    "frames of one drive are alike, so chance moves AP at least this much"
+    f"95 %: bootstrap of the frames ({RESAMPLES:,} resamples; sequences in blocks of "
+    f"{SEQUENCE_BLOCK} frames); frames of one drive are alike, so chance moves AP at least "
+    "this much"
 )
 
 
@@ -180,7 +188,7 @@ def tracking_table(result: EvalResult) -> str:
     )
     if t.mota_intervals:
         shown = ", ".join(f"{g} {_interval(v)}" for g, v in t.mota_intervals.items())
-        lines.append(f"MOTA 95 % (bootstrap, blocks of 10 frames): {shown}")
+        lines.append(f"MOTA 95 % (bootstrap, blocks of {SEQUENCE_BLOCK} frames): {shown}")
     return "\n".join(lines)
 
 
