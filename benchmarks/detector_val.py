@@ -7,13 +7,15 @@ training input came from), and gets the distances of the default method on its m
 (IoU >= 0.5, score >= 0.25). The teachers run as in the pseudo-label recipe (native resolution,
 tiles) and their ensemble is the weighted boxes fusion that wrote the training labels. With
 `--tracking`, the models also run end to end on tracking sequence 0002 (OUT/val/tracking): Car
-IDF1 with their own boxes, beside the labelled boxes'. Times are per frame, on this machine.
+IDF1 with their own boxes, beside the labelled boxes'. `--intervals` adds each AP's 95 %
+bootstrap interval over the frames (`monodist eval --intervals`). Times are per frame, on this
+machine.
 
 Usage: python benchmarks/detector_val.py --data /work/cache/detector --teachers ../shared/teachers
            [--model models/default.onnx --model models/default-int8.onnx] [--no-teachers]
            [--teacher NAME ...] [--scales 1,0.5,0]
            [--ensemble yolox-nano,nanodet-m-416,nanodet-m-320 --ensemble fastestdet,...]
-           [--tracking] [--threads 2] [--json OUT.json]
+           [--tracking] [--intervals] [--threads 2] [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -91,6 +93,8 @@ def row(name: str, result: EvalResult, ms: float) -> dict:
     for group in GROUPS:
         ap = result.detection.get(group, {})
         out[f"{group} AP50"], out[f"{group} AP70"] = ap.get("ap50"), ap.get("ap70")
+        out[f"{group} AP50 95 %"] = ap.get("ap50_interval")
+        out[f"{group} AP70 95 %"] = ap.get("ap70_interval")
         out[f"{group} n_gt"] = ap.get("n_gt")
     car = result.distance(result.config.distance).get("Car", {}).get("all", {})
     out |= {k: car.get(k) for k in ("n", "abs_rel", "rmse", "delta1")}
@@ -101,12 +105,16 @@ def print_table(title: str, rows: list[dict]) -> None:
     def f(v: float | None) -> str:
         return "-" if v is None else f"{v:.3f}"
 
+    def ap(r: dict, key: str) -> str:  # "0.615" or, with --intervals, "0.615 [0.54, 0.70]"
+        bounds = r.get(f"{key} 95 %")
+        return f(r[key]) + (f" [{bounds[0]:.2f}, {bounds[1]:.2f}]" if bounds else "")
+
     print(f"\n{title}\n")
     head = [f"{g} AP50 (AP70)" for g in GROUPS] + ["Car AbsRel (n)", "Car RMSE m", "ms/frame"]
     print("| detector | " + " | ".join(head) + " |")
     print("|---|" + "---:|" * len(head))
     for r in rows:
-        cells = [f"{f(r[f'{g} AP50'])} ({f(r[f'{g} AP70'])})" for g in GROUPS]
+        cells = [f"{ap(r, f'{g} AP50')} ({ap(r, f'{g} AP70')})" for g in GROUPS]
         cells += [f"{f(r['abs_rel'])} ({r['n'] or 0})", f(r["rmse"]), f"{r['ms']:.0f}"]
         print(f"| {r['detector']} | " + " | ".join(cells) + " |")
 
@@ -129,6 +137,7 @@ def main() -> None:
         help="the teachers of one ensemble row (repeatable; default: one row of all teachers)",
     )  # fmt: skip
     parser.add_argument("--tracking", action="store_true", help="also sequence 0002, end to end")
+    parser.add_argument("--intervals", action="store_true", help="95 %% bootstrap intervals of AP")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
         "--frames", default="val/object",
@@ -142,7 +151,9 @@ def main() -> None:
     print(f"CPU: {cpu_features().describe()}; {args.threads} threads")
 
     def score(data: Path, name: str, run: Callable[[np.ndarray], Detections]) -> EvalResult:
-        config = EvalConfig(data=data, model=Path(name), classes=CLASSES, track=True)
+        config = EvalConfig(
+            data=data, model=Path(name), classes=CLASSES, track=True, intervals=args.intervals
+        )
         return evaluate(config, detector=run)
 
     runs = None
