@@ -82,12 +82,14 @@ def test_eval_pred_tracks_equals_eval_model(tmp_path: Path, model: Path) -> None
                "--conf", "0.25", "--iou", "0.6", "--save-tracks", "mot", "--no-frames",
                "--out", out, "-q").exit_code == 0  # fmt: skip
     by_model, by_tracks = tmp_path / "model.json", tmp_path / "tracks.json"
-    assert cli("eval", "--data", data, "--model", model, "--json", by_model, "-q").exit_code == 0
-    result = cli("eval", "--data", data, "--pred-tracks", out / "tracks", "--json", by_tracks)
+    both = ("--data", data, "--intervals", "--json")
+    assert cli("eval", *both, by_model, "--model", model, "-q").exit_code == 0
+    result = cli("eval", *both, by_tracks, "--pred-tracks", out / "tracks")
     assert result.exit_code == 0, result.output
     want = json.loads(by_model.read_text())["tracking"]["vehicle"]
     got = json.loads(by_tracks.read_text())["tracking"]["vehicle"]
     assert got == want and got["idf1"] < 1  # the Van's labelled id change costs IDF1
+    assert len(got["mota_interval"]) == 2  # the same resamples of the same frames
     assert "IDF1" in result.stdout or "idf1" in result.stdout.lower()
 
 

@@ -266,6 +266,8 @@ def _evaluate_tracks(config: EvalConfig, layout: str, start: float) -> EvalResul
             tracking.add_tracks(
                 frame.key, frame.objects, frame.track_ids or (), ids, xyxy, frame.objects
             )
+    if config.intervals and frames:
+        tracking.add_mota_intervals(_resampled_frames(len(frames), layout))
     return EvalResult(
         config=config,
         layout=layout,
@@ -375,6 +377,11 @@ def detection_ap(
         entry["n_gt"] = int(result.n_gt[0])
         out[group] = entry
     return out
+
+
+def _resampled_frames(n_frames: int, layout: str) -> np.ndarray:
+    """The --intervals bootstrap's frame indices: sequences in blocks, object frames singly."""
+    return resample_frames(n_frames, RESAMPLES, SEQUENCE_BLOCK if layout == "tracking" else 1)
 
 
 def interval95(samples: np.ndarray) -> list[float] | None:
@@ -507,15 +514,13 @@ def evaluate(
             )
     detection = None if config.gt_boxes else detection_ap(all_dets, all_objects, groups)
     if config.intervals and frames:
-        block = SEQUENCE_BLOCK if layout == "tracking" else 1
-        indices = resample_frames(len(frames), RESAMPLES, block)
+        indices = _resampled_frames(len(frames), layout)
         for group, entry in (detection or {}).items():
             resampled = resampled_detection_ap(all_dets, all_objects, group, indices)
             for key, draws in resampled.items():
                 entry[f"{key}_interval"] = None if entry[key] is None else interval95(draws)
         if tracking is not None:
-            for group, acc in tracking.acc.items():
-                tracking.mota_intervals[group] = interval95(acc.resampled_mota(indices))
+            tracking.add_mota_intervals(indices)
     return EvalResult(
         config=config,
         layout=layout,

@@ -26,7 +26,7 @@ from monodist import kitti
 from monodist.depth.metrics import binned_metrics
 from monodist.detections import Detections
 from monodist.distance import kitti_class
-from monodist.evaluate import ground_truth, group_members
+from monodist.evaluate import ground_truth, group_members, interval95
 from monodist.track.metrics import MotAccumulator
 from monodist.track.stage import TrackingOptions, TrackingStage
 
@@ -46,7 +46,7 @@ class TrackingEvaluation:
         self.max_depth_m = max_depth_m
         self.options = options or TrackingOptions()
         self.acc = {g: MotAccumulator() for g in self.groups}
-        self.mota_intervals: dict[str, list[float] | None] = {}  # set by eval --intervals
+        self.mota_intervals: dict[str, list[float] | None] = {}  # add_mota_intervals
         self.rows: list[tuple[str, float, float, float]] = []  # class, z, per-frame, smoothed
         self.speeds: list[tuple[str, float, float, float]] = []  # class, true, predicted, z
         self._seq: str | None = None
@@ -149,6 +149,11 @@ class TrackingEvaluation:
             "rmse_mps_within_30m": float(np.sqrt(np.mean(err[near] ** 2))) if near.any() else None,
             "n_within_30m": int(near.sum()),
         }
+
+    def add_mota_intervals(self, indices: np.ndarray) -> None:
+        """Each class's MOTA interval on these frame resamples (`eval --intervals`)."""
+        for group, acc in self.acc.items():
+            self.mota_intervals[group] = interval95(acc.resampled_mota(indices))
 
     def to_json(self) -> dict:
         tracking = {}
