@@ -7,12 +7,13 @@ vehicle AP50 / AP70 is then recomputed on bootstrap resamples of the frames, the
 for every model (`monodist.ap.resample_frames`). The table gives each model's AP (on a
 tracking sequence also the MOTA of its Car tracks, as `monodist eval` scores them) with its
 95 % interval and, paired, its difference from the first model (the reference) with the
-interval of that difference and the share of resamples in which it is ahead. IDF1 matches
-whole tracks, so it has no per-frame share to resample and is left out. Object frames are
-resampled one by one; a tracking sequence in blocks of `--block` consecutive frames, since
-neighbouring frames are near-copies. Frames of one raw drive are alike too (the 42 object
-frames come from five drives), so read the intervals as a lower bound of the noise, not a test
-that settles a close call.
+interval of that difference and the shares of resamples in which it is ahead and behind (ties,
+common for MOTA, are neither). IDF1 matches whole tracks, so it has no per-frame share to
+resample and is left out. Object frames are resampled one by one; a tracking sequence in
+circular blocks of `--block` consecutive frames of its own, since neighbouring frames are
+near-copies. Frames of one raw drive are alike too (the 42 object frames come from five
+drives), so read the intervals as a lower bound of the noise, not a test that settles a close
+call.
 
 Usage: python benchmarks/compare_detectors.py --data VAL/object --data VAL/tracking
            --model models/default.onnx --model OTHER.onnx [--imgsz 640] [--resamples 2000]
@@ -22,6 +23,7 @@ Usage: python benchmarks/compare_detectors.py --data VAL/object --data VAL/track
 from __future__ import annotations
 
 import argparse
+from itertools import groupby
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +39,6 @@ from monodist.evaluate import (
     SEQUENCE_BLOCK,
     EvalConfig,
     EvalResult,
-    detection_ap,
     evaluate,
     interval95,
     resampled_detection_ap,
@@ -46,10 +47,19 @@ from monodist.evaluate import (
 GROUP = "vehicle"
 
 
-def interval(samples: np.ndarray) -> str:
+def interval(samples: np.ndarray, signed: bool = False) -> str:
     """'[lo, hi]': the central 95 % of the finite samples."""
-    lo, hi = interval95(samples) or (np.nan, np.nan)
-    return f"[{lo:+.3f}, {hi:+.3f}]" if lo < 0 else f"[{lo:.3f}, {hi:.3f}]"
+    bounds = interval95(samples)
+    if bounds is None:
+        return "[-]"
+    sign = "+" if signed else ""
+    return f"[{bounds[0]:{sign}.3f}, {bounds[1]:{sign}.3f}]"
+
+
+def shares(diff: np.ndarray) -> str:
+    """'ahead 80 %, behind 15 %' of the resamples (ties are neither)."""
+    diff = diff[np.isfinite(diff)]
+    return f"ahead {np.mean(diff > 0):.0%}, behind {np.mean(diff < 0):.0%}" if len(diff) else "-"
 
 
 def scored(
@@ -70,19 +80,24 @@ def scored(
 def compare(
     models: list[Path], data: Path, imgsz: int | None, resamples: int, block: int, threads: int
 ) -> None:
-    frames = kitti.labelled_frames(data, need_images=True)
+    """Print the table of one data set: every model on the same resamples of its frames."""
+    frames = kitti.labelled_frames(data)
     objects = [f.objects for f in frames]
     tracking = kitti.find_layout(data) == "tracking"
-    indices = resample_frames(len(frames), resamples, block if tracking else 1, seed=0)
+    sequences = [f.key.rsplit("/", 1)[0] for f in frames] if tracking else [""] * len(frames)
+    lengths = [len(list(run)) for _, run in groupby(sequences)]
+    indices = resample_frames(lengths, resamples, block if tracking else 1, seed=0)
+    if indices is None:
+        raise SystemExit(f"{data}: too few frames for a bootstrap ({len(frames)})")
     point, boot = {}, {}
     for model in models:
         runs, result = scored(model, data, imgsz, threads)
-        assert len(runs) == len(frames), (len(runs), len(frames))
-        point[model] = dict(detection_ap(runs, objects, (GROUP,))[GROUP])
+        if len(runs) != len(frames) or result.detection is None:
+            raise SystemExit(f"{model}: {len(runs)} frames scored of {len(frames)}")
+        point[model] = dict(result.detection[GROUP])
         boot[model] = resampled_detection_ap(runs, objects, GROUP, indices)
-        if tracking:  # MOTA of the Car tracks, as `monodist eval` reports it
+        if tracking and result.tracking is not None:  # Car tracks' MOTA, as `monodist eval`'s
             acc = result.tracking.acc["Car"]
-            assert len(acc.frame_errors) == len(frames), (len(acc.frame_errors), len(frames))
             point[model]["mota"] = acc.summary()["mota"]
             boot[model]["mota"] = acc.resampled_mota(indices)
 
@@ -92,7 +107,7 @@ def compare(
     how = f"blocks of {block} frames" if tracking else "frames one by one"
     print(f"\n{data}: {len(frames)} frames, {n_gt} {GROUP} boxes; {resamples} resamples, {how}")
     header = [f"{titles[k]} [95 %]" for k in keys]
-    header += [f"{titles[k]} - reference [95 %], ahead" for k in keys]
+    header += [f"{titles[k]} - reference [95 %]" for k in keys]
     print("| model | " + " | ".join(header) + " |")
     print("|---|" + "---:|" * len(header))
     ref = models[0]
@@ -104,7 +119,7 @@ def compare(
                 continue
             diff = boot[model][k] - boot[ref][k]
             delta = point[model][k] - point[ref][k]
-            cells.append(f"{delta:+.3f} {interval(diff)}, {np.nanmean(diff > 0):.0%}")
+            cells.append(f"{delta:+.3f} {interval(diff, signed=True)}, {shares(diff)}")
         print(f"| {model} | " + " | ".join(cells) + " |")
 
 

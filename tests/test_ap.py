@@ -123,17 +123,29 @@ def test_resampled_ap_on_the_frames_themselves_is_the_ap() -> None:
     assert resampled_ap(detections, truths, once, iou_threshold=0.7)[0] == pytest.approx(whole)
     shuffled = np.random.default_rng(1).permutation(12)[None]  # the order of frames is no matter
     assert resampled_ap(detections, truths, shuffled, iou_threshold=0.7)[0] == pytest.approx(whole)
-    samples = resampled_ap(detections, truths, resample_frames(12, 300), iou_threshold=0.7)
+    samples = resampled_ap(detections, truths, resample_frames([12], 300), iou_threshold=0.7)
     assert samples.shape == (300,) and samples.std() > 0
     assert np.percentile(samples, 2.5) < whole < np.percentile(samples, 97.5)
 
 
-def test_resample_frames_draws_whole_blocks_of_consecutive_frames() -> None:
-    rows = resample_frames(23, 50, block=5, seed=3)
-    assert rows.shape == (50, 23) and rows.min() >= 0 and rows.max() <= 22
-    blocks = rows[:, :20].reshape(50, 4, 5)
-    assert (np.diff(blocks, axis=2) == 1).all()  # each block runs through consecutive frames
-    assert (resample_frames(23, 50, block=5, seed=3) == rows).all()  # same seed, same frames
-    assert resample_frames(4, 2, block=9).shape == (2, 4)  # a block longer than the sequence
+def test_resampled_ap_weights_a_frame_drawn_twice_as_two_copies() -> None:
+    detections, truths = _frames(np.random.default_rng(2), 6)
+    rows = np.array([[0, 0, 3, 5, 5, 5], [1, 2, 2, 4, 4, 0]])
+    for row, got in zip(rows, resampled_ap(detections, truths, rows), strict=True):
+        copies = [detections[f] for f in row], [truths[f] for f in row]
+        assert got == pytest.approx(evaluate_ap(*copies, NAMES[:1]).ap[0])
+
+
+def test_resample_frames_draws_blocks_within_each_sequence_and_every_frame_alike() -> None:
+    rows = resample_frames([23, 17], 400, block=5, seed=3)
+    assert rows.shape == (400, 40)
+    assert (rows[:, :23] < 23).all() and (rows[:, 23:] >= 23).all()  # no block spans two
+    steps = np.diff(rows[:, :20].reshape(400, 4, 5), axis=2)
+    assert np.isin(steps, [1, -22]).all()  # consecutive frames, wrapping to the first
+    drawn = np.bincount(rows.ravel(), minlength=40) / 400
+    assert drawn.min() > 0.8 and drawn.max() < 1.2  # the first and last frames too
+    assert (resample_frames([23, 17], 400, block=5, seed=3) == rows).all()  # same seed
+    assert resample_frames([9], 10, block=10) is None  # one block: the same frames every time
+    assert resample_frames([1], 10) is None
     with pytest.raises(ValueError):
-        resample_frames(0, 10)
+        resample_frames([5], 0)

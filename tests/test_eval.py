@@ -386,14 +386,32 @@ def test_tracking_layout_with_images_and_a_model(tmp_path: Path) -> None:
     assert "ap50_interval" not in report["detection"]["Car"] and "mota_interval" not in car
 
 
-def test_intervals_resample_the_frames_in_blocks(tmp_path: Path) -> None:
-    """--intervals on a 4-frame sequence: a block of 10 frames holds the whole sequence, so
-    every resample is the sequence itself and the intervals shrink to the figures."""
+def test_intervals_need_more_frames_than_one_block(tmp_path: Path) -> None:
+    """--intervals on a 4-frame sequence: one block of 10 frames would hold the whole sequence,
+    the same frames in every resample, so there is no interval to give."""
     report, result = _fake_model_tracking_run(tmp_path, "Van", "--intervals")
-    car = report["detection"]["Car"]
-    assert car["ap50_interval"] == [1.0, 1.0] and car["ap70_interval"] == [1.0, 1.0]
-    assert report["tracking"]["Car"]["mota_interval"] == pytest.approx([0.75, 0.75])
+    assert report["detection"]["Car"]["ap50_interval"] is None
+    assert report["tracking"]["Car"]["mota_interval"] is None
     assert "AP50 95 %" in result.stdout and "MOTA 95 % (bootstrap" in result.stdout
+
+
+def test_intervals_on_object_frames(tmp_path: Path) -> None:
+    data, out = tmp_path / "object", tmp_path / "eval.json"
+    for sub in ("image_2", "label_2", "calib"):  # the fixture's frame three times
+        (source,) = (FIXTURE / sub).iterdir()
+        for frame in ("000001", "000002", "000003"):
+            (data / sub).mkdir(parents=True, exist_ok=True)
+            shutil.copy(source, data / sub / f"{frame}{source.suffix}")
+    model = write_fake_model(tmp_path / "fake.onnx")
+    result = eval_cli("--data", data, "--model", model, "--intervals", "--json", out)
+    assert result.exit_code == 0, result.output
+    detection = json.loads(out.read_text())["detection"]
+    for entry in detection.values():
+        if entry["ap50"] is None:
+            assert entry["ap50_interval"] is None
+        else:  # three equal frames: every resample is the same AP
+            assert entry["ap50_interval"] == pytest.approx([entry["ap50"]] * 2)
+    assert any(entry["ap50"] is not None for entry in detection.values())
 
 
 def test_tracking_does_not_score_a_track_on_a_dontcare_region(tmp_path: Path) -> None:

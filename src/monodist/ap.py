@@ -142,7 +142,12 @@ def average_precision(tp: np.ndarray, score: np.ndarray, n_gt: int) -> float:
     tp_cum = np.cumsum(hits)
     recall = tp_cum / n_gt
     precision = tp_cum / np.arange(1, len(hits) + 1)
-    # Precision envelope: the best precision at this recall or any higher one.
+    return _envelope_area(recall, precision)
+
+
+def _envelope_area(recall: np.ndarray, precision: np.ndarray) -> float:
+    """Area under the precision envelope (the best precision at this recall or any higher
+    one), recall and precision taken after each detection in score order."""
     mrec = np.concatenate([[0.0], recall, [1.0]])
     mpre = np.concatenate([[0.0], precision, [0.0]])
     mpre = np.maximum.accumulate(mpre[::-1])[::-1]
@@ -197,22 +202,33 @@ def evaluate_ap(
 
 
 def resample_frames(
-    n_frames: int, n_resamples: int = 2000, block: int = 1, seed: int = 0
-) -> np.ndarray:
-    """(n_resamples, n_frames) frame indices for a bootstrap of a per-frame metric.
+    lengths: Sequence[int], n_resamples: int = 2000, block: int = 1, seed: int = 0
+) -> np.ndarray | None:
+    """(n_resamples, sum(lengths)) frame indices for a bootstrap of a per-frame metric, or None
+    where the frames hold fewer than two blocks (one block is always the same frames: no
+    interval can be read from it).
 
-    block > 1 draws runs of `block` consecutive frames (a moving-block bootstrap): frames of a
-    video sequence are near-copies, and resampling them one by one would make the interval
-    too narrow. Pass the same indices to every model compared, so each resample scores the
-    same frames (a paired comparison, much tighter than two separate intervals).
+    lengths: the frames of each sequence, in order (object frames: one length, block 1).
+    block > 1 draws runs of `block` consecutive frames of one sequence (a circular block
+    bootstrap: a run may wrap from a sequence's last frame to its first, so every frame is
+    drawn equally often): neighbouring video frames are near-copies, and resampling them one by
+    one would make the interval too narrow. Each sequence keeps its length. Pass the same
+    indices to every model compared, so each resample scores the same frames (a paired
+    comparison, much tighter than two separate intervals).
     """
-    if n_frames < 1 or n_resamples < 1 or block < 1:
-        raise ValueError("resample_frames needs at least one frame, resample and block frame")
-    block = min(block, n_frames)
+    if n_resamples < 1 or block < 1 or any(n < 0 for n in lengths):
+        raise ValueError("resample_frames needs lengths >= 0, n_resamples >= 1 and block >= 1")
+    if sum(-(-n // block) for n in lengths) < 2:
+        return None
     rng = np.random.default_rng(seed)
-    n_blocks = -(-n_frames // block)  # ceil: whole blocks, cut to n_frames
-    starts = rng.integers(0, n_frames - block + 1, size=(n_resamples, n_blocks))
-    return (starts[:, :, None] + np.arange(block)).reshape(n_resamples, -1)[:, :n_frames]
+    parts, offset = [], 0
+    for n in lengths:
+        if n:
+            starts = rng.integers(0, n, size=(n_resamples, -(-n // block)))
+            runs = (starts[:, :, None] + np.arange(block)) % n  # (R, blocks, block)
+            parts.append(offset + runs.reshape(n_resamples, -1)[:, :n])
+        offset += n
+    return np.concatenate(parts, axis=1)
 
 
 def resampled_ap(
@@ -223,10 +239,17 @@ def resampled_ap(
     region_overlap: float = REGION_OVERLAP,
 ) -> np.ndarray:
     """(R,) AP of class 0 on each row of `indices` (resample_frames), NaN where a resample
-    holds no counted ground truth. Each frame is matched once; a resample only re-ranks."""
+    holds no counted ground truth.
+
+    Each frame is matched once and the detections ranked once; a resample weights each
+    detection by how often its frame was drawn. A detection drawn k times is k equal entries
+    of the ranking, and all-point AP only reads the precision after the last of them (the
+    envelope takes the highest precision at or above each recall), so the weighted cumulative
+    sums give the AP of the resample exactly, up to the order of equal scores."""
     if len(detections) != len(truths):
         raise ValueError(f"{len(detections)} detection frames but {len(truths)} truth frames")
-    labels, scores, n_gt = [], [], np.zeros(len(truths), np.int64)
+    hits, scores, frames = [], [], []
+    n_gt = np.zeros(len(truths), np.int64)
     for f, (det, truth) in enumerate(zip(detections, truths, strict=True)):
         is_c, mine = truth.class_id == 0, det.class_id == 0
         n_gt[f] = int((is_c & ~truth.ignore).sum())
@@ -235,15 +258,20 @@ def resampled_ap(
             truth.ignore_regions, iou_threshold, region_overlap,
         )  # fmt: skip
         kept = label != IGNORED
-        labels.append(label[kept] == TP)
+        hits.append(label[kept] == TP)
         scores.append(det.score[mine][kept])
-    return np.array(
-        [
-            average_precision(
-                np.concatenate([labels[f] for f in row]),
-                np.concatenate([scores[f] for f in row]),
-                int(n_gt[row].sum()),
-            )
-            for row in np.asarray(indices)
-        ]
-    )
+        frames.append(np.full(int(kept.sum()), f))
+    order = np.argsort(-np.concatenate([np.zeros(0), *scores]), kind="stable")
+    hit = np.concatenate([np.zeros(0, bool), *hits])[order]
+    frame = np.concatenate([np.zeros(0, np.int64), *frames])[order]
+    out = np.full(len(indices), np.nan)
+    for r, row in enumerate(np.asarray(indices)):
+        drawn = np.bincount(row, minlength=len(truths))  # (F,) times each frame is drawn
+        total_gt = int(drawn @ n_gt)
+        weight = drawn[frame]
+        last = weight > 0  # the entry after the last copy of each drawn detection
+        if total_gt == 0:
+            continue
+        tp_cum = np.cumsum(weight * hit)[last]
+        out[r] = _envelope_area(tp_cum / total_gt, tp_cum / np.cumsum(weight)[last])
+    return out

@@ -33,7 +33,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
-from itertools import compress
+from itertools import compress, groupby
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -266,8 +266,8 @@ def _evaluate_tracks(config: EvalConfig, layout: str, start: float) -> EvalResul
             tracking.add_tracks(
                 frame.key, frame.objects, frame.track_ids or (), ids, xyxy, frame.objects
             )
-    if config.intervals and frames:
-        tracking.add_mota_intervals(_resampled_frames(len(frames), layout))
+    if config.intervals:
+        tracking.add_mota_intervals(_resampled_frames(frames, layout))
     return EvalResult(
         config=config,
         layout=layout,
@@ -379,9 +379,13 @@ def detection_ap(
     return out
 
 
-def _resampled_frames(n_frames: int, layout: str) -> np.ndarray:
-    """The --intervals bootstrap's frame indices: sequences in blocks, object frames singly."""
-    return resample_frames(n_frames, RESAMPLES, SEQUENCE_BLOCK if layout == "tracking" else 1)
+def _resampled_frames(frames: Sequence[kitti.LabelledFrame], layout: str) -> np.ndarray | None:
+    """The --intervals bootstrap's frame indices: each tracking sequence in circular blocks of
+    its own frames, object frames one by one (None: too few frames for an interval)."""
+    if layout != "tracking":
+        return resample_frames([len(frames)], RESAMPLES)
+    lengths = [len(list(run)) for _, run in groupby(f.key.rsplit("/", 1)[0] for f in frames)]
+    return resample_frames(lengths, RESAMPLES, SEQUENCE_BLOCK)
 
 
 def interval95(samples: np.ndarray) -> list[float] | None:
@@ -513,12 +517,14 @@ def evaluate(
                 frame.key, labelled, track_ids, results[config.distance], matched, frame.objects
             )
     detection = None if config.gt_boxes else detection_ap(all_dets, all_objects, groups)
-    if config.intervals and frames:
-        indices = _resampled_frames(len(frames), layout)
+    if config.intervals:
+        indices = _resampled_frames(frames, layout)
         for group, entry in (detection or {}).items():
-            resampled = resampled_detection_ap(all_dets, all_objects, group, indices)
-            for key, draws in resampled.items():
-                entry[f"{key}_interval"] = None if entry[key] is None else interval95(draws)
+            usable = indices is not None and entry["ap50"] is not None
+            draws = resampled_detection_ap(all_dets, all_objects, group, indices) if usable else {}
+            for iou in AP_IOUS:
+                key = f"ap{round(iou * 100)}"
+                entry[f"{key}_interval"] = interval95(draws[key]) if key in draws else None
         if tracking is not None:
             tracking.add_mota_intervals(indices)
     return EvalResult(

@@ -80,8 +80,8 @@ def distance_table(result: EvalResult, euclidean: bool = False) -> str:
     return "\n".join(lines)
 
 
-def _interval(bounds: object) -> str:
-    return f"[{bounds[0]:.3f}, {bounds[1]:.3f}]" if isinstance(bounds, list) else "-"
+def _interval(bounds: list[float] | None) -> str:
+    return "-" if bounds is None else f"[{bounds[0]:.3f}, {bounds[1]:.3f}]"
 
 
 def detection_table(detection: Mapping[str, Mapping]) -> str:

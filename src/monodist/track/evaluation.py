@@ -150,10 +150,12 @@ class TrackingEvaluation:
             "n_within_30m": int(near.sum()),
         }
 
-    def add_mota_intervals(self, indices: np.ndarray) -> None:
-        """Each class's MOTA interval on these frame resamples (`eval --intervals`)."""
+    def add_mota_intervals(self, indices: np.ndarray | None) -> None:
+        """Each class's MOTA interval on these frame resamples (`eval --intervals`; None: too
+        few frames for one)."""
         for group, acc in self.acc.items():
-            self.mota_intervals[group] = interval95(acc.resampled_mota(indices))
+            draws = None if indices is None else acc.resampled_mota(indices)
+            self.mota_intervals[group] = None if draws is None else interval95(draws)
 
     def to_json(self) -> dict:
         tracking = {}

@@ -40,7 +40,7 @@ class MotAccumulator:
     _gt_len: dict = field(default_factory=lambda: defaultdict(int))
     _hyp_len: dict = field(default_factory=lambda: defaultdict(int))
     # per update: (labelled boxes, misses + false positives + switches), for resampled_mota
-    frame_errors: list = field(default_factory=list)
+    frame_errors: list[tuple[int, int]] = field(default_factory=list, repr=False)
 
     def update(
         self,
