@@ -4,7 +4,7 @@ The validation drives hold 148 vehicles on 42 object frames and 266 on sequence 
 found or missed moves AP50 by about 0.007, so a 0.02 difference between two checkpoints can be
 chance. Each model runs once over each data set (at the AP thresholds of `monodist eval`); its
 vehicle AP50 / AP70 is then recomputed on bootstrap resamples of the frames, the same resamples
-for every model (`monodist.ap.resample_frames`). The table gives each model's AP (on a
+for every model (`monodist.evaluate.frame_resamples`). The table gives each model's AP (on a
 tracking sequence also the MOTA of its Car tracks, as `monodist eval` scores them) with its
 95 % interval and, paired, its difference from the first model (the reference) with the
 interval of that difference and the shares of resamples in which it is ahead and behind (ties,
@@ -23,13 +23,11 @@ Usage: python benchmarks/compare_detectors.py --data VAL/object --data VAL/track
 from __future__ import annotations
 
 import argparse
-from itertools import groupby
 from pathlib import Path
 
 import numpy as np
 
 from monodist import kitti
-from monodist.ap import resample_frames
 from monodist.detections import Detections
 from monodist.detector import OnnxDetector
 from monodist.evaluate import (
@@ -40,6 +38,7 @@ from monodist.evaluate import (
     EvalConfig,
     EvalResult,
     evaluate,
+    frame_resamples,
     interval95,
     resampled_detection_ap,
 )
@@ -83,10 +82,9 @@ def compare(
     """Print the table of one data set: every model on the same resamples of its frames."""
     frames = kitti.labelled_frames(data)
     objects = [f.objects for f in frames]
-    tracking = kitti.find_layout(data) == "tracking"
-    sequences = [f.key.rsplit("/", 1)[0] for f in frames] if tracking else [""] * len(frames)
-    lengths = [len(list(run)) for _, run in groupby(sequences)]
-    indices = resample_frames(lengths, resamples, block if tracking else 1, seed=0)
+    layout = kitti.find_layout(data)
+    tracking = layout == "tracking"
+    indices = frame_resamples(frames, layout, resamples, block)
     if indices is None:
         raise SystemExit(f"{data}: too few frames for a bootstrap ({len(frames)})")
     point, boot = {}, {}

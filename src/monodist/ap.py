@@ -155,6 +155,29 @@ def _envelope_area(recall: np.ndarray, precision: np.ndarray) -> float:
     return float(np.sum((mrec[step + 1] - mrec[step]) * mpre[step + 1]))
 
 
+def _frame_labels(
+    detections: Sequence[Detections],
+    truths: Sequence[GroundTruth],
+    class_id: int,
+    iou_threshold: float,
+    region_overlap: float,
+) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """Frame by frame, one class: its detections' TP / FP / IGNORED labels (match_frame) and
+    scores, and (F,) the counted ground truth of each frame."""
+    labels, scores = [], []
+    n_gt = np.zeros(len(truths), np.int64)
+    for f, (det, truth) in enumerate(zip(detections, truths, strict=True)):
+        is_c, mine = truth.class_id == class_id, det.class_id == class_id
+        n_gt[f] = int((is_c & ~truth.ignore).sum())
+        label = match_frame(
+            det.xyxy[mine], det.score[mine], truth.xyxy[is_c], truth.ignore[is_c],
+            truth.ignore_regions, iou_threshold, region_overlap,
+        )  # fmt: skip
+        labels.append(label)
+        scores.append(det.score[mine])
+    return labels, scores, n_gt
+
+
 def evaluate_ap(
     detections: Sequence[Detections],
     truths: Sequence[GroundTruth],
@@ -166,35 +189,18 @@ def evaluate_ap(
     if len(detections) != len(truths):
         raise ValueError(f"{len(detections)} detection frames but {len(truths)} truth frames")
     nc = len(names)
-    scores: list[list[np.ndarray]] = [[] for _ in range(nc)]
-    labels: list[list[np.ndarray]] = [[] for _ in range(nc)]
-    n_gt = np.zeros(nc, np.int64)
-    for det, truth in zip(detections, truths, strict=True):
-        for c in range(nc):
-            is_c = truth.class_id == c
-            n_gt[c] += int((is_c & ~truth.ignore).sum())
-            mine = det.class_id == c
-            if not mine.any():
-                continue
-            labels[c].append(
-                match_frame(
-                    det.xyxy[mine],
-                    det.score[mine],
-                    truth.xyxy[is_c],
-                    truth.ignore[is_c],
-                    truth.ignore_regions,
-                    iou_threshold,
-                    region_overlap,
-                )
-            )
-            scores[c].append(det.score[mine])
     ap = np.full(nc, np.nan)
+    n_gt = np.zeros(nc, np.int64)
     n_tp = np.zeros(nc, np.int64)
     n_fp = np.zeros(nc, np.int64)
     for c in range(nc):
-        label = np.concatenate(labels[c]) if labels[c] else np.zeros(0, np.int64)
-        score = np.concatenate(scores[c]) if scores[c] else np.zeros(0)
+        labels, scores, frame_gt = _frame_labels(
+            detections, truths, c, iou_threshold, region_overlap
+        )
+        label = np.concatenate([np.zeros(0, np.int64), *labels])
+        score = np.concatenate([np.zeros(0), *scores])
         kept = label != IGNORED
+        n_gt[c] = int(frame_gt.sum())
         n_tp[c] = int((label == TP).sum())
         n_fp[c] = int((label == FP).sum())
         ap[c] = average_precision(label[kept] == TP, score[kept], int(n_gt[c]))
@@ -248,30 +254,20 @@ def resampled_ap(
     sums give the AP of the resample exactly, up to the order of equal scores."""
     if len(detections) != len(truths):
         raise ValueError(f"{len(detections)} detection frames but {len(truths)} truth frames")
-    hits, scores, frames = [], [], []
-    n_gt = np.zeros(len(truths), np.int64)
-    for f, (det, truth) in enumerate(zip(detections, truths, strict=True)):
-        is_c, mine = truth.class_id == 0, det.class_id == 0
-        n_gt[f] = int((is_c & ~truth.ignore).sum())
-        label = match_frame(
-            det.xyxy[mine], det.score[mine], truth.xyxy[is_c], truth.ignore[is_c],
-            truth.ignore_regions, iou_threshold, region_overlap,
-        )  # fmt: skip
-        kept = label != IGNORED
-        hits.append(label[kept] == TP)
-        scores.append(det.score[mine][kept])
-        frames.append(np.full(int(kept.sum()), f))
-    order = np.argsort(-np.concatenate([np.zeros(0), *scores]), kind="stable")
-    hit = np.concatenate([np.zeros(0, bool), *hits])[order]
-    frame = np.concatenate([np.zeros(0, np.int64), *frames])[order]
+    labels, scores, n_gt = _frame_labels(detections, truths, 0, iou_threshold, region_overlap)
+    label = np.concatenate([np.zeros(0, np.int64), *labels])
+    frame = np.repeat(np.arange(len(truths)), [len(x) for x in labels])
+    kept = label != IGNORED
+    order = np.argsort(-np.concatenate([np.zeros(0), *scores])[kept], kind="stable")
+    hit, frame = (label[kept] == TP)[order], frame[kept][order]
     out = np.full(len(indices), np.nan)
     for r, row in enumerate(np.asarray(indices)):
         drawn = np.bincount(row, minlength=len(truths))  # (F,) times each frame is drawn
         total_gt = int(drawn @ n_gt)
-        weight = drawn[frame]
-        last = weight > 0  # the entry after the last copy of each drawn detection
         if total_gt == 0:
             continue
-        tp_cum = np.cumsum(weight * hit)[last]
-        out[r] = _envelope_area(tp_cum / total_gt, tp_cum / np.cumsum(weight)[last])
+        weight = drawn[frame]
+        ranked = weight > 0  # the detections of the frames drawn, each once with its weight
+        tp_cum = np.cumsum(weight * hit)[ranked]
+        out[r] = _envelope_area(tp_cum / total_gt, tp_cum / np.cumsum(weight)[ranked])
     return out

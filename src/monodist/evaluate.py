@@ -267,7 +267,7 @@ def _evaluate_tracks(config: EvalConfig, layout: str, start: float) -> EvalResul
                 frame.key, frame.objects, frame.track_ids or (), ids, xyxy, frame.objects
             )
     if config.intervals:
-        tracking.add_mota_intervals(_resampled_frames(frames, layout))
+        tracking.add_mota_intervals(frame_resamples(frames, layout))
     return EvalResult(
         config=config,
         layout=layout,
@@ -379,13 +379,20 @@ def detection_ap(
     return out
 
 
-def _resampled_frames(frames: Sequence[kitti.LabelledFrame], layout: str) -> np.ndarray | None:
-    """The --intervals bootstrap's frame indices: each tracking sequence in circular blocks of
-    its own frames, object frames one by one (None: too few frames for an interval)."""
+def frame_resamples(
+    frames: Sequence[kitti.LabelledFrame],
+    layout: str,
+    n_resamples: int = RESAMPLES,
+    block: int = SEQUENCE_BLOCK,
+    seed: int = 0,
+) -> np.ndarray | None:
+    """Bootstrap indices of labelled frames (`monodist.ap.resample_frames`): each tracking
+    sequence in circular blocks of its own frames, object frames one by one (None: too few
+    frames for an interval). `eval --intervals` and benchmarks/compare_detectors.py."""
     if layout != "tracking":
-        return resample_frames([len(frames)], RESAMPLES)
+        return resample_frames([len(frames)], n_resamples, seed=seed)
     lengths = [len(list(run)) for _, run in groupby(f.key.rsplit("/", 1)[0] for f in frames)]
-    return resample_frames(lengths, RESAMPLES, SEQUENCE_BLOCK)
+    return resample_frames(lengths, n_resamples, block, seed)
 
 
 def interval95(samples: np.ndarray) -> list[float] | None:
@@ -518,7 +525,7 @@ def evaluate(
             )
     detection = None if config.gt_boxes else detection_ap(all_dets, all_objects, groups)
     if config.intervals:
-        indices = _resampled_frames(frames, layout)
+        indices = frame_resamples(frames, layout)
         for group, entry in (detection or {}).items():
             usable = indices is not None and entry["ap50"] is not None
             draws = resampled_detection_ap(all_dets, all_objects, group, indices) if usable else {}

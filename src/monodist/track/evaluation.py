@@ -154,8 +154,9 @@ class TrackingEvaluation:
         """Each class's MOTA interval on these frame resamples (`eval --intervals`; None: too
         few frames for one)."""
         for group, acc in self.acc.items():
-            draws = None if indices is None else acc.resampled_mota(indices)
-            self.mota_intervals[group] = None if draws is None else interval95(draws)
+            self.mota_intervals[group] = (
+                None if indices is None else interval95(acc.resampled_mota(indices))
+            )
 
     def to_json(self) -> dict:
         tracking = {}
