@@ -5,11 +5,12 @@ found or missed moves AP50 by about 0.007, so a 0.02 difference between two chec
 chance. Each model runs once over each data set (at the AP thresholds of `monodist eval`); its
 vehicle AP50 / AP70 is then recomputed on bootstrap resamples of the frames, the same resamples
 for every model (`monodist.evaluate.frame_resamples`). The table gives each model's AP (on a
-tracking sequence also the MOTA of its Car tracks, as `monodist eval` scores them) with its
-95 % interval and, paired, its difference from the first model (the reference) with the
-interval of that difference and the shares of resamples in which it is ahead and behind (ties,
-common for MOTA, are neither). IDF1 matches whole tracks, so it has no per-frame share to
-resample and is left out. Object frames are resampled one by one; a tracking sequence in
+tracking sequence also the MOTA and IDF1 of its Car tracks, as `monodist eval` scores them)
+with its 95 % interval and, paired, its difference from the first model (the reference) with
+the interval of that difference and the shares of resamples in which it is ahead and behind
+(ties, common for MOTA, are neither). IDF1's trajectory assignment is solved again on each
+resample's counts (`MotAccumulator.resampled_idf1`). Object frames are resampled one by one; a
+tracking sequence in
 circular blocks of `--block` consecutive frames of its own, since neighbouring frames are
 near-copies. Frames of one raw drive are alike too (the 42 object frames come from five
 drives), so read the intervals as a lower bound of the noise, not a test that settles a close
@@ -94,13 +95,14 @@ def compare(
             raise SystemExit(f"{model}: {len(runs)} frames scored of {len(frames)}")
         point[model] = dict(result.detection[GROUP])
         boot[model] = resampled_detection_ap(runs, objects, GROUP, indices)
-        if tracking and result.tracking is not None:  # Car tracks' MOTA, as `monodist eval`'s
+        if tracking and result.tracking is not None:  # Car tracks, as `monodist eval`'s
             acc = result.tracking.acc["Car"]
-            point[model]["mota"] = acc.summary()["mota"]
+            point[model]["mota"], point[model]["idf1"] = acc.summary()["mota"], acc.idf1()
             boot[model]["mota"] = acc.resampled_mota(indices)
+            boot[model]["idf1"] = acc.resampled_idf1(indices)
 
-    keys = ("ap50", "ap70", "mota") if tracking else ("ap50", "ap70")
-    titles = {"ap50": "AP50", "ap70": "AP70", "mota": "Car MOTA"}
+    keys = ("ap50", "ap70", "mota", "idf1") if tracking else ("ap50", "ap70")
+    titles = {"ap50": "AP50", "ap70": "AP70", "mota": "Car MOTA", "idf1": "Car IDF1"}
     n_gt = point[models[0]]["n_gt"]
     how = f"blocks of {block} frames" if tracking else "frames one by one"
     print(f"\n{data}: {len(frames)} frames, {n_gt} {GROUP} boxes; {resamples} resamples, {how}")

@@ -384,6 +384,7 @@ def test_tracking_layout_with_images_and_a_model(tmp_path: Path) -> None:
     assert report["distance_smoothed"]["Car"]["all"]["n"] == 3
     assert "Tracking (labelled tracks" in result.stdout
     assert "ap50_interval" not in report["detection"]["Car"] and "mota_interval" not in car
+    assert "idf1_interval" not in car
 
 
 def test_intervals_need_more_frames_than_one_block(tmp_path: Path) -> None:
@@ -391,8 +392,9 @@ def test_intervals_need_more_frames_than_one_block(tmp_path: Path) -> None:
     the same frames in every resample, so there is no interval to give."""
     report, result = _fake_model_tracking_run(tmp_path, "Van", "--intervals")
     assert report["detection"]["Car"]["ap50_interval"] is None
-    assert report["tracking"]["Car"]["mota_interval"] is None
-    assert "AP50 95 %" in result.stdout and "MOTA 95 % (bootstrap" in result.stdout
+    car = report["tracking"]["Car"]
+    assert car["mota_interval"] is None and car["idf1_interval"] is None
+    assert "AP50 95 %" in result.stdout and "Car MOTA -, IDF1 -" in result.stdout
 
 
 def test_intervals_on_object_frames(tmp_path: Path) -> None:

@@ -89,7 +89,8 @@ def test_eval_pred_tracks_equals_eval_model(tmp_path: Path, model: Path) -> None
     want = json.loads(by_model.read_text())["tracking"]["vehicle"]
     got = json.loads(by_tracks.read_text())["tracking"]["vehicle"]
     assert got == want and got["idf1"] < 1  # the Van's labelled id change costs IDF1
-    assert "mota_interval" in got  # alike by both paths (8 frames: too few for one, None)
+    assert {"mota_interval", "idf1_interval"} <= set(got)  # alike by both paths (8 frames:
+    # too few for an interval, None)
     assert "IDF1" in result.stdout or "idf1" in result.stdout.lower()
 
 

@@ -264,6 +264,40 @@ def test_mot_metrics_by_hand() -> None:
     # 3 boxes, twice); frame 2 four times (its two switches on its two boxes, four times)
     rows = np.array([[0, 1, 2, 3], [2, 3, 2, 3], [1, 1, 1, 1]])
     np.testing.assert_allclose(acc.resampled_mota(rows), [1 - 4 / 7, 1 - 4 / 6, 1 - 8 / 8])
+    # IDF1 of the same rows: frames 3 and 4 twice hold 1 <-> 8 four times in 12 boxes; frame 2
+    # four times holds 1 <-> 8 and 2 <-> 7 four times each in 16 boxes
+    np.testing.assert_allclose(acc.resampled_idf1(rows), [2 * 4 / 14, 2 * 4 / 12, 2 * 8 / 16])
+
+
+def test_resampled_idf1_is_idf1_of_the_drawn_frames() -> None:
+    """Against an accumulator fed the drawn frames in turn, on random tracks with id swaps,
+    overlapping objects and shared tracks (groups of more than one pair)."""
+    rng = np.random.default_rng(3)
+    frames = []
+    for _ in range(12):
+        n = int(rng.integers(1, 5))
+        gt = rng.uniform(0, 80, (n, 2))
+        gt_xyxy = np.concatenate([gt, gt + 20], 1)
+        hyp_xyxy = gt_xyxy + rng.normal(0, 4, (n, 4))
+        keep = rng.random(n) < 0.8
+        gt_ids = list(rng.permutation(4)[:n])
+        hyp_ids = [int(rng.integers(0, 6)) for _ in range(n)]
+        hyp_ids = list(dict.fromkeys(hyp_ids))  # one box per track id in a frame
+        m = min(len(hyp_ids), int(keep.sum()))
+        # and a car far from the others, tracked by id 9 alone: a lone (gt, track) pair
+        far = np.array([[300.0, 0, 320, 20]])
+        frames.append(([*gt_ids, 99], np.concatenate([gt_xyxy, far]), [*hyp_ids[:m], 9],
+                       np.concatenate([hyp_xyxy[keep][:m], far])))  # fmt: skip
+    acc = MotAccumulator()
+    for frame in frames:
+        acc.update(*frame)
+    assert acc.resampled_idf1(np.arange(12)[None])[0] == pytest.approx(acc.idf1())
+    rows = rng.integers(0, 12, (5, 12))
+    for row, got in zip(rows, acc.resampled_idf1(rows), strict=True):
+        drawn = MotAccumulator()
+        for f in row:
+            drawn.update(*frames[f])
+        assert got == pytest.approx(drawn.idf1())
 
 
 def test_mot_metrics_excuse_tracks_on_dontcare_and_neighbours() -> None:

@@ -267,7 +267,7 @@ def _evaluate_tracks(config: EvalConfig, layout: str, start: float) -> EvalResul
                 frame.key, frame.objects, frame.track_ids or (), ids, xyxy, frame.objects
             )
     if config.intervals:
-        tracking.add_mota_intervals(frame_resamples(frames, layout))
+        tracking.add_intervals(frame_resamples(frames, layout))
     return EvalResult(
         config=config,
         layout=layout,
@@ -533,7 +533,7 @@ def evaluate(
                 key = f"ap{round(iou * 100)}"
                 entry[f"{key}_interval"] = interval95(draws[key]) if key in draws else None
         if tracking is not None:
-            tracking.add_mota_intervals(indices)
+            tracking.add_intervals(indices)
     return EvalResult(
         config=config,
         layout=layout,

@@ -186,9 +186,12 @@ def tracking_table(result: EvalResult) -> str:
         "AbsRel: per-frame and smoothed depth of the same tracked boxes; speed RMSE in m/s "
         "against the labelled track's z differences"
     )
-    if t.mota_intervals:
-        shown = ", ".join(f"{g} {_interval(v)}" for g, v in t.mota_intervals.items())
-        lines.append(f"MOTA 95 % (bootstrap, blocks of {SEQUENCE_BLOCK} frames): {shown}")
+    if t.intervals:
+        shown = "; ".join(
+            f"{g} MOTA {_interval(v['mota'])}, IDF1 {_interval(v['idf1'])}"
+            for g, v in t.intervals.items()
+        )
+        lines.append(f"95 % (bootstrap, blocks of {SEQUENCE_BLOCK} frames): {shown}")
     return "\n".join(lines)
 
 

@@ -46,7 +46,8 @@ class TrackingEvaluation:
         self.max_depth_m = max_depth_m
         self.options = options or TrackingOptions()
         self.acc = {g: MotAccumulator() for g in self.groups}
-        self.mota_intervals: dict[str, list[float] | None] = {}  # add_mota_intervals
+        # add_intervals: class -> {"mota": [lo, hi] or None, "idf1": ...}
+        self.intervals: dict[str, dict[str, list[float] | None]] = {}
         self.rows: list[tuple[str, float, float, float]] = []  # class, z, per-frame, smoothed
         self.speeds: list[tuple[str, float, float, float]] = []  # class, true, predicted, z
         self._seq: str | None = None
@@ -150,13 +151,14 @@ class TrackingEvaluation:
             "n_within_30m": int(near.sum()),
         }
 
-    def add_mota_intervals(self, indices: np.ndarray | None) -> None:
-        """Each class's MOTA interval on these frame resamples (`eval --intervals`; None: too
-        few frames for one)."""
+    def add_intervals(self, indices: np.ndarray | None) -> None:
+        """Each class's MOTA and IDF1 intervals on these frame resamples (`eval --intervals`;
+        None: too few frames for one)."""
         for group, acc in self.acc.items():
-            self.mota_intervals[group] = (
-                None if indices is None else interval95(acc.resampled_mota(indices))
-            )
+            self.intervals[group] = {
+                "mota": None if indices is None else interval95(acc.resampled_mota(indices)),
+                "idf1": None if indices is None else interval95(acc.resampled_idf1(indices)),
+            }
 
     def to_json(self) -> dict:
         tracking = {}
@@ -168,8 +170,8 @@ class TrackingEvaluation:
                 "id_switches": s["id_switches"],
                 "n_gt": s["n_gt"],
             }
-            if group in self.mota_intervals:
-                tracking[group]["mota_interval"] = self.mota_intervals[group]
+            for key, bounds in self.intervals.get(group, {}).items():
+                tracking[group][f"{key}_interval"] = bounds
         return {
             "tracking": tracking,
             "distance_smoothed": {g: self.depth_metrics(g) for g in self.groups},

@@ -41,6 +41,9 @@ class MotAccumulator:
     _hyp_len: dict = field(default_factory=lambda: defaultdict(int))
     # per update: (labelled boxes, misses + false positives + switches), for resampled_mota
     frame_errors: list[tuple[int, int]] = field(default_factory=list, repr=False)
+    # per update: (labelled ids, scored track ids, overlapping (gt, track) pairs), for
+    # resampled_idf1
+    frame_ids: list[tuple[list, list, list[tuple]]] = field(default_factory=list, repr=False)
 
     def update(
         self,
@@ -79,13 +82,15 @@ class MotAccumulator:
 
         self.n_gt += len(gt_ids)
         self.n_hyp += len(hyp_ids) - len(ignored)
+        scored = [h for j, h in enumerate(hyp_ids) if j not in ignored]
+        overlapping = [(gt_ids[i], hyp_ids[j]) for i, j in zip(*np.nonzero(ok), strict=True)]
         for g in gt_ids:
             self._gt_len[g] += 1
-        for j, h in enumerate(hyp_ids):
-            if j not in ignored:
-                self._hyp_len[h] += 1
-        for i, j in zip(*np.nonzero(ok), strict=True):
-            self._overlap[(gt_ids[i], hyp_ids[j])] += 1
+        for h in scored:
+            self._hyp_len[h] += 1
+        for pair in overlapping:
+            self._overlap[pair] += 1
+        self.frame_ids.append((gt_ids, scored, overlapping))
         for i, j in pairs.items():
             g, h = gt_ids[i], hyp_ids[j]
             if g in self._last_match and self._last_match[g] != h:
@@ -99,11 +104,47 @@ class MotAccumulator:
 
     def resampled_mota(self, indices: np.ndarray) -> np.ndarray:
         """(R,) MOTA on each row of update indices (`monodist.ap.resample_frames`), NaN where a
-        row holds no labelled box: a bootstrap interval of MOTA from its per-frame errors.
-        IDF1 matches whole tracks over the sequence, so it has no per-frame share to resample."""
+        row holds no labelled box: a bootstrap interval of MOTA from its per-frame errors."""
         counts = np.array(self.frame_errors, np.int64).reshape(-1, 2)[np.asarray(indices)]
         n_gt, errors = counts[..., 0].sum(-1), counts[..., 1].sum(-1)
         return np.where(n_gt > 0, 1 - errors / np.maximum(n_gt, 1), np.nan)
+
+    def resampled_idf1(self, indices: np.ndarray) -> np.ndarray:
+        """(R,) IDF1 on each row of update indices, NaN where a row holds no box: each drawn
+        frame's labelled boxes, track boxes and overlaps counted as often as the row draws it,
+        and the trajectory assignment solved again on those counts (IDF1 of the drawn frames
+        fed in one after another, exactly: its counts do not depend on the frames' order)."""
+        indices = np.atleast_2d(np.asarray(indices))
+        pairs = list(self._overlap)
+        gts, hyps = list(self._gt_len), list(self._hyp_len)
+        g_index = {g: i for i, g in enumerate(gts)}
+        h_index = {h: i for i, h in enumerate(hyps)}
+        p_index = {pair: i for i, pair in enumerate(pairs)}
+        n_frames = len(self.frame_ids)
+        boxes = np.zeros(n_frames)  # labelled + scored track boxes of each frame
+        overlap = np.zeros((n_frames, len(pairs)))  # frame, (gt, track) pair -> 0 / 1
+        for f, (gt_ids, scored, overlapping) in enumerate(self.frame_ids):
+            boxes[f] = len(gt_ids) + len(scored)
+            overlap[f, [p_index[pair] for pair in overlapping]] = 1
+        draws = np.zeros((len(indices), n_frames))
+        np.add.at(draws, (np.arange(len(indices))[:, None], indices), 1)
+        totals, counts = draws @ boxes, draws @ overlap  # (R,), (R, pairs)
+        # The assignment splits into the connected groups of overlapping gt / track ids: each
+        # is solved alone (a lone pair is its own answer), not one matrix of all ids.
+        idtp = np.zeros(len(indices))
+        for group in _connected(pairs, g_index, h_index):
+            if len(group) == 1:
+                idtp += counts[:, group[0]]
+                continue
+            # the group's gt ids as rows, its track ids as columns of a small overlap matrix
+            rows = np.unique([g_index[pairs[k][0]] for k in group], return_inverse=True)[1]
+            cols = np.unique([h_index[pairs[k][1]] for k in group], return_inverse=True)[1]
+            matrix = np.zeros((rows.max() + 1, cols.max() + 1))
+            for r in range(len(indices)):
+                matrix[rows, cols] = counts[r, group]
+                a, b = linear_sum_assignment(-matrix)
+                idtp[r] += matrix[a, b].sum()
+        return np.where(totals > 0, 2 * idtp / np.maximum(totals, 1), np.nan)
 
     def _ignored(
         self,
@@ -154,3 +195,21 @@ class MotAccumulator:
             "misses": self.misses,
             "false_positives": self.false_positives,
         }
+
+
+def _connected(pairs: list[tuple], g_index: dict, h_index: dict) -> list[list[int]]:
+    """Indices of `pairs` grouped by the connected components of the gt / track id graph."""
+    parent = list(range(len(g_index) + len(h_index)))  # gt ids first, then track ids
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for g, h in pairs:
+        parent[root(g_index[g])] = root(len(g_index) + h_index[h])
+    groups: dict[int, list[int]] = defaultdict(list)
+    for k, (g, _) in enumerate(pairs):
+        groups[root(g_index[g])].append(k)
+    return list(groups.values())
