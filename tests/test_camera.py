@@ -137,6 +137,21 @@ def test_bare_projection_is_normalised_by_scale(tmp_path: Path) -> None:
     assert _pinhole(load_calib(path)) == pytest.approx(KITTI_P2)
 
 
+def test_a_skewed_matrix_is_warned_about(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Skew is not modelled: a camera matrix whose skew moves edge points by a pixel or more is
+    loaded with one warning naming the file; a negligible skew (rounding) says nothing."""
+    k = np.array([[1000.0, 4.0, 640.0], [0, 1000.0, 360.0], [0, 0, 1]])  # 1.44 px at the top
+    with caplog.at_level(logging.WARNING, logger="monodist.camera"):
+        assert _pinhole(load_calib(_write(tmp_path, " ".join(map(str, k.ravel()))))) == (
+            1000.0, 1000.0, 640.0, 360.0
+        )  # fmt: skip
+        [record] = caplog.records
+        k[0, 1] = 0.001
+        load_calib(_write(tmp_path, " ".join(map(str, k.ravel()))))
+    assert "has skew 4 px" in record.getMessage() and "1.4 px" in record.getMessage()
+    assert len(caplog.records) == 1
+
+
 def test_opencv_yaml_written_by_filestorage(tmp_path: Path) -> None:
     path = tmp_path / "camera.yaml"
     k = np.array([[1000.0, 0, 640.5], [0, 1001.0, 360.25], [0, 0, 1]])

@@ -333,7 +333,8 @@ def _from_matrix(
 
     The third row must be [0, 0, s(, t)]: anything else means the matrix includes a rotation
     and P[0,0] would not be fx. Scale is normalised by s (P is defined up to scale). Skew
-    (m[0,1]) is ignored.
+    (m[0,1]) is not modelled: it is warned about when it moves points near the frame's top or
+    bottom edge sideways by a pixel or more.
     """
     s = m[2, 2]
     tol = 1e-6 * max(1.0, float(np.abs(m[:, :3]).max()))
@@ -346,6 +347,14 @@ def _from_matrix(
         )
     with np.errstate(all="ignore"):  # a tiny s overflows: inf is then refused by Intrinsics
         m = m / s
+        # x = fx X/Z + skew Y/Z + cx: ignoring skew shifts a point by skew (v - cy) / fy px
+        shift = abs(m[0, 1] * m[1, 2] / m[1, 1]) if m[1, 1] else 0.0
+    if np.isfinite(shift) and shift >= 1.0:
+        _log.warning(
+            "%s: %s has skew %.3g px, which monodist does not model: lateral positions near "
+            "the frame's top and bottom are off by up to %.1f px",
+            path.name, what, m[0, 1], shift,
+        )  # fmt: skip
     return _make(
         path,
         what,
