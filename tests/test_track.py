@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.optimize import linear_sum_assignment
 
 from monodist import kitti
 from monodist.camera import load_calib
@@ -291,7 +292,15 @@ def test_resampled_idf1_is_idf1_of_the_drawn_frames() -> None:
     acc = MotAccumulator()
     for frame in frames:
         acc.update(*frame)
-    assert acc.resampled_idf1(np.arange(12)[None])[0] == pytest.approx(acc.idf1())
+    # IDF1 by its definition: one assignment over all ids, of the frames' overlap counts
+    gts = sorted({g for gt_ids, _, _ in acc.frame_ids for g in gt_ids})
+    hyps = sorted({h for _, track_ids, _ in acc.frame_ids for h in track_ids})
+    overlap = np.zeros((len(gts), len(hyps)))
+    for _, _, pairs in acc.frame_ids:
+        for g, h in pairs:
+            overlap[gts.index(g), hyps.index(h)] += 1
+    rows, cols = linear_sum_assignment(-overlap)
+    assert acc.idf1() == pytest.approx(2 * overlap[rows, cols].sum() / (acc.n_gt + acc.n_hyp))
     rows = rng.integers(0, 12, (5, 12))
     for row, got in zip(rows, acc.resampled_idf1(rows), strict=True):
         drawn = MotAccumulator()

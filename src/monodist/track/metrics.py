@@ -36,9 +36,6 @@ class MotAccumulator:
     switches: int = 0
     matches: int = 0
     _last_match: dict = field(default_factory=dict)  # gt id -> hyp id last matched
-    _overlap: dict = field(default_factory=lambda: defaultdict(int))  # (gt, hyp) -> frames
-    _gt_len: dict = field(default_factory=lambda: defaultdict(int))
-    _hyp_len: dict = field(default_factory=lambda: defaultdict(int))
     # per update: (labelled boxes, misses + false positives + switches), for resampled_mota
     frame_errors: list[tuple[int, int]] = field(default_factory=list, repr=False)
     # per update: (labelled ids, scored track ids, overlapping (gt, track) pairs), for
@@ -84,12 +81,6 @@ class MotAccumulator:
         self.n_hyp += len(hyp_ids) - len(ignored)
         scored = [h for j, h in enumerate(hyp_ids) if j not in ignored]
         overlapping = [(gt_ids[i], hyp_ids[j]) for i, j in zip(*np.nonzero(ok), strict=True)]
-        for g in gt_ids:
-            self._gt_len[g] += 1
-        for h in scored:
-            self._hyp_len[h] += 1
-        for pair in overlapping:
-            self._overlap[pair] += 1
         self.frame_ids.append((gt_ids, scored, overlapping))
         for i, j in pairs.items():
             g, h = gt_ids[i], hyp_ids[j]
@@ -115,10 +106,9 @@ class MotAccumulator:
         and the trajectory assignment solved again on those counts (IDF1 of the drawn frames
         fed in one after another, exactly: its counts do not depend on the frames' order)."""
         indices = np.atleast_2d(np.asarray(indices))
-        pairs = list(self._overlap)
-        gts, hyps = list(self._gt_len), list(self._hyp_len)
-        g_index = {g: i for i, g in enumerate(gts)}
-        h_index = {h: i for i, h in enumerate(hyps)}
+        pairs = list(dict.fromkeys(pair for _, _, overlaps in self.frame_ids for pair in overlaps))
+        g_index = {g: i for i, g in enumerate(dict.fromkeys(g for g, _ in pairs))}
+        h_index = {h: i for i, h in enumerate(dict.fromkeys(h for _, h in pairs))}
         p_index = {pair: i for i, pair in enumerate(pairs)}
         n_frames = len(self.frame_ids)
         boxes = np.zeros(n_frames)  # labelled + scored track boxes of each frame
@@ -167,19 +157,7 @@ class MotAccumulator:
         return set(np.flatnonzero(alone & excused).tolist())
 
     def idf1(self) -> float:
-        if self.n_gt + self.n_hyp == 0:
-            return float("nan")
-        gts, hyps = list(self._gt_len), list(self._hyp_len)
-        if not gts or not hyps:
-            return 0.0
-        g_index = {g: i for i, g in enumerate(gts)}
-        h_index = {h: j for j, h in enumerate(hyps)}
-        overlap = np.zeros((len(gts), len(hyps)))
-        for (g, h), n in self._overlap.items():
-            overlap[g_index[g], h_index[h]] = n
-        rows, cols = linear_sum_assignment(-overlap)
-        idtp = overlap[rows, cols].sum()
-        return float(2 * idtp / (self.n_gt + self.n_hyp))
+        return float(self.resampled_idf1(np.arange(len(self.frame_ids)))[0])
 
     def summary(self) -> dict[str, float | int]:
         mota = (
