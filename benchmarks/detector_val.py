@@ -8,7 +8,8 @@ training input came from), and gets the distances of the default method on its m
 tiles) and their ensemble is the weighted boxes fusion that wrote the training labels. With
 `--tracking`, the models also run end to end on tracking sequence 0002 (OUT/val/tracking): Car
 IDF1 with their own boxes, beside the labelled boxes'. `--intervals` adds each AP's 95 %
-bootstrap interval over the frames (`monodist eval --intervals`). Times are per frame, on this
+bootstrap interval over the frames, and the sequence's Car IDF1 and MOTA intervals (`monodist
+eval --intervals`). Times are per frame, on this
 machine.
 
 Usage: python benchmarks/detector_val.py --data /work/cache/detector --teachers ../shared/teachers
@@ -193,17 +194,22 @@ def main() -> None:
         print("|---|---:|---:|---:|---:|")
         for t in tracking:
             ap = f"{t['ap50']:.3f} ({t['ap70']:.3f})" if "ap50" in t else "-"
-            print(f"| {t['boxes']} | {t['idf1']:.3f} | {t['mota']:.3f} | {t['id_switches']} "
-                  f"| {ap} |")  # fmt: skip
+            idf1, mota = (f"{t[k]:.3f}" + _bounds(t.get(f"{k}_interval")) for k in ("idf1", "mota"))
+            print(f"| {t['boxes']} | {idf1} | {mota} | {t['id_switches']} | {ap} |")
     if args.json is not None:
         payload = {"cpu": cpu_features().describe(), "rows": rows, "tracking": tracking}
         args.json.write_text(json.dumps(payload, indent=1) + "\n")
 
 
+def _bounds(interval: list[float] | None) -> str:
+    return "" if interval is None else f" [{interval[0]:.2f}, {interval[1]:.2f}]"
+
+
 def _idf1(result: EvalResult) -> dict:
     assert result.tracking is not None
     car = result.tracking.to_json()["tracking"]["Car"]
-    out = {k: car[k] for k in ("idf1", "mota", "id_switches")}
+    keys = ("idf1", "mota", "id_switches", "idf1_interval", "mota_interval")
+    out = {k: car[k] for k in keys if k in car}  # the intervals with --intervals
     if result.detection is not None:  # a detector's boxes: its AP on the sequence too
         out |= {k: result.detection["vehicle"][k] for k in ("ap50", "ap70")}
     return out
