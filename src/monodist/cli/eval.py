@@ -173,7 +173,7 @@ def eval_(
         bool,
         typer.Option(
             "--intervals",
-            help="Also give 95 % bootstrap intervals of AP and MOTA (2,000 resamples of the "
+            help="Also give 95 % bootstrap intervals of AP, MOTA and IDF1 (2,000 resamples of the "
             "frames, tracking sequences in blocks of 10): how far chance moves them on these "
             "frames.",
             rich_help_panel=OUTPUT,
