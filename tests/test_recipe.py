@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from monodist.errors import MonodistError
-from monodist.train.augment import AugmentConfig, copy_paste
+from monodist.train.augment import AugmentConfig, copy_paste, kitti_strip
 from monodist.train.data import BucketBatchSampler, KittiDataset
 from monodist.train.holdout import VAL_DRIVES, from_validation_drive, split_by_drive
 from monodist.train.pseudolabel import DONTCARE, FrameLabels, clip_stride, temporal_consistency
@@ -211,3 +211,13 @@ def test_validation_frames_are_the_pixels_detect_feeds_the_model() -> None:
     expected = np.rint(tensor[0] * 255).astype(np.uint8)
     difference = np.abs(sample.image.numpy().astype(int) - expected.astype(int))
     assert difference.max() <= 1  # the same resize; letterbox's pad may round differently
+
+
+def test_kitti_strip_is_centred_on_the_vehicles_inside_the_frame() -> None:
+    # a 1280x720 frame: a strip of 1280 / (1242 / 375) = 386 rows
+    cars = np.array([[100, 380, 200, 440], [600, 390, 700, 450], [900, 300, 1000, 900]])
+    assert kitti_strip((1280, 720), cars) == (420 - 193, 386)  # median centre 420
+    assert kitti_strip((1280, 720), np.zeros((0, 4))) == (360 - 193, 386)  # none: the middle
+    lower = cars + np.array([0, 300, 0, 300])
+    assert kitti_strip((1280, 720), lower) == (720 - 386, 386)  # at the bottom
+    assert kitti_strip((1242, 375), cars) == (0, 375)  # already KITTI-shaped: the whole frame

@@ -249,3 +249,22 @@ def _overlap(box: np.ndarray, others: np.ndarray) -> float:
     area = (box[2] - box[0]) * (box[3] - box[1])
     areas = (others[:, 2] - others[:, 0]) * (others[:, 3] - others[:, 1])
     return float((inter / np.maximum(np.minimum(area, areas), 1e-6)).max())
+
+
+KITTI_ASPECT = 1242 / 375  # width / height of a KITTI frame
+
+
+def kitti_strip(image_wh: tuple[int, int], vehicle_xyxy: np.ndarray) -> tuple[int, int]:
+    """(top row, height) of the full-width strip of KITTI's aspect cut from a taller frame.
+
+    Why: a 16:9 dashcam frame trains at 672x384, and every fine-tune that mixed such frames into
+    the KITTI-shaped ones lost AP on KITTI drives; cut to KITTI's shape, the same footage trains
+    at the KITTI input instead (benchmarks/kitti_strips.py, models/README.md). The strip is
+    centred on the median vehicle box centre (vehicles sit about the horizon; the frame's middle
+    when it has none) and kept inside the frame.
+    """
+    w, h = image_wh
+    height = min(h, round(w / KITTI_ASPECT))
+    centres = (np.asarray(vehicle_xyxy, np.float64).reshape(-1, 4)[:, [1, 3]]).mean(1)
+    centre = float(np.median(centres)) if len(centres) else h / 2
+    return int(np.clip(round(centre - height / 2), 0, h - height)), height
