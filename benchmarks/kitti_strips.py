@@ -1,12 +1,13 @@
 """A KITTI-shaped copy of a detector_data.py pool: every sample trains at KITTI's input.
 
-The pool's KITTI-shaped samples (aspect within 0.15 of 1242:375) are linked as they are; every
-other sample at least --min-width px wide becomes one full-width strip of KITTI's aspect
+The pool's KITTI-shaped samples (wider than `monodist.train.data.WIDE_ASPECT`, the rule
+detector_data.py and the copy-paste use) are linked as they are; every other sample at least
+--min-width px wide becomes one full-width strip of KITTI's aspect
 (`monodist.train.augment.kitti_strip`: centred on its vehicles), its labels clipped to the
 strip and those cut below 60 % of their height made DontCare (neither target nor background);
-narrower samples are left out (a strip of a 480 px frame would be enlarged 1.5x at the
-KITTI input). val/ and paste_positions.txt are linked from the pool. The fine-tunes on such
-copies and why none was shipped: models/README.md, "What did not beat it".
+narrower samples are left out (a strip of a 480 px frame would be enlarged 1.5x at the KITTI
+input). val/ and paste_positions.txt are linked from the pool. The fine-tunes on such copies
+and why none was shipped: models/README.md, "What did not beat it".
 
 Usage: python benchmarks/kitti_strips.py --data POOL --out OUT [--min-width 640]
        then: python benchmarks/train_default.py --data OUT --init models/default.pt ...
@@ -23,7 +24,8 @@ import cv2
 import numpy as np
 
 from monodist import kitti
-from monodist.train.augment import KITTI_ASPECT, clip_boxes, kitti_strip
+from monodist.train.augment import clip_boxes, kitti_strip
+from monodist.train.data import WIDE_ASPECT
 
 VEHICLES = ("Car", "Van", "Truck")
 MIN_VISIBLE = 0.6  # a label keeps its (clipped) box when this much of its height is inside
@@ -61,7 +63,7 @@ def main() -> None:
         image = cv2.imread(str(path))
         objects = kitti.read_labels(args.data / "train" / "label_2" / f"{path.stem}.txt", True)
         h, w = image.shape[:2]
-        if abs(w / h - KITTI_ASPECT) < 0.15:
+        if w / h > WIDE_ASPECT:
             (images / path.name).unlink(missing_ok=True)
             os.symlink(path.resolve(), images / path.name)
             kitti.write_labels(labels / f"{path.stem}.txt", objects)
