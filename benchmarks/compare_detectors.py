@@ -10,11 +10,10 @@ with its 95 % interval and, paired, its difference from the first model (the ref
 the interval of that difference and the shares of resamples in which it is ahead and behind
 (ties, common for MOTA, are neither). IDF1's trajectory assignment is solved again on each
 resample's counts (`MotAccumulator.resampled_idf1`). Object frames are resampled one by one; a
-tracking sequence in
-circular blocks of `--block` consecutive frames of its own, since neighbouring frames are
-near-copies. Frames of one raw drive are alike too (the 42 object frames come from five
-drives), so read the intervals as a lower bound of the noise, not a test that settles a close
-call.
+tracking sequence in circular blocks of `--block` consecutive frames of its own, since
+neighbouring frames are near-copies. Frames of one raw drive are alike too (the 42 object
+frames come from five drives), so read the intervals as a lower bound of the noise, not a test
+that settles a close call.
 
 Usage: python benchmarks/compare_detectors.py --data VAL/object --data VAL/tracking
            --model models/default.onnx --model OTHER.onnx [--imgsz 640] [--resamples 2000]

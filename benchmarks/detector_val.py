@@ -9,8 +9,7 @@ tiles) and their ensemble is the weighted boxes fusion that wrote the training l
 `--tracking`, the models also run end to end on tracking sequence 0002 (OUT/val/tracking): Car
 IDF1 with their own boxes, beside the labelled boxes'. `--intervals` adds each AP's 95 %
 bootstrap interval over the frames, and the sequence's Car IDF1 and MOTA intervals (`monodist
-eval --intervals`). Times are per frame, on this
-machine.
+eval --intervals`). Times are per frame, on this machine.
 
 Usage: python benchmarks/detector_val.py --data /work/cache/detector --teachers ../shared/teachers
            [--model models/default.onnx --model models/default-int8.onnx] [--no-teachers]
@@ -107,8 +106,7 @@ def print_table(title: str, rows: list[dict]) -> None:
         return "-" if v is None else f"{v:.3f}"
 
     def ap(r: dict, key: str) -> str:  # "0.615" or, with --intervals, "0.615 [0.54, 0.70]"
-        bounds = r.get(f"{key} 95 %")
-        return f(r[key]) + (f" [{bounds[0]:.2f}, {bounds[1]:.2f}]" if bounds else "")
+        return f(r[key]) + _bounds(r.get(f"{key} 95 %"))
 
     print(f"\n{title}\n")
     head = [f"{g} AP50 (AP70)" for g in GROUPS] + ["Car AbsRel (n)", "Car RMSE m", "ms/frame"]
