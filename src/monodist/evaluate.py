@@ -100,7 +100,7 @@ class EvalConfig:
     device: str = "cpu"  # where the model runs (monodist.detector: cpu, openvino, cuda, auto)
     track: bool = True  # tracking layout: also run the tracker and score it
     fps: float = 10.0  # frame rate of tracking sequences (KITTI: 10 Hz)
-    intervals: bool = False  # 95 % bootstrap intervals of AP and MOTA (resample_frames)
+    intervals: bool = False  # 95 % bootstrap intervals of AP, MOTA, IDF1 (resample_frames)
 
     def __post_init__(self) -> None:
         modes = (self.model, self.pred, self.pred_tracks)

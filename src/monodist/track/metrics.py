@@ -36,8 +36,8 @@ class MotAccumulator:
     switches: int = 0
     matches: int = 0
     _last_match: dict = field(default_factory=dict)  # gt id -> hyp id last matched
-    # per update: (labelled boxes, misses + false positives + switches), for resampled_mota
-    frame_errors: list[tuple[int, int]] = field(default_factory=list, repr=False)
+    # per update: misses + false positives + switches, for resampled_mota
+    frame_errors: list[int] = field(default_factory=list, repr=False)
     # per update: (labelled ids, scored track ids, overlapping (gt, track) pairs), for
     # resampled_idf1
     frame_ids: list[tuple[list, list, list[tuple]]] = field(default_factory=list, repr=False)
@@ -91,13 +91,15 @@ class MotAccumulator:
         self.misses += len(gt_ids) - len(pairs)
         self.false_positives += len(hyp_ids) - len(pairs) - len(ignored)
         errors = self.misses + self.false_positives + self.switches - errors_before
-        self.frame_errors.append((len(gt_ids), errors))
+        self.frame_errors.append(errors)
 
     def resampled_mota(self, indices: np.ndarray) -> np.ndarray:
         """(R,) MOTA on each row of update indices (`monodist.ap.resample_frames`), NaN where a
         row holds no labelled box: a bootstrap interval of MOTA from its per-frame errors."""
-        counts = np.array(self.frame_errors, np.int64).reshape(-1, 2)[np.asarray(indices)]
-        n_gt, errors = counts[..., 0].sum(-1), counts[..., 1].sum(-1)
+        indices = np.asarray(indices)
+        frame_gt = np.array([len(gt_ids) for gt_ids, _, _ in self.frame_ids], np.int64)
+        n_gt = frame_gt[indices].sum(-1)
+        errors = np.array(self.frame_errors, np.int64)[indices].sum(-1)
         return np.where(n_gt > 0, 1 - errors / np.maximum(n_gt, 1), np.nan)
 
     def resampled_idf1(self, indices: np.ndarray) -> np.ndarray:
