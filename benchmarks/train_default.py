@@ -40,6 +40,10 @@ def main() -> None:
         help="whole frames only: a closing stage at the validation's frame layout",
     )  # fmt: skip
     parser.add_argument(
+        "--zoom", type=float, default=0.0,
+        help="probability of a near-vehicle close-up instead of a mosaic (augment.zoom_placement)",
+    )  # fmt: skip
+    parser.add_argument(
         "--freeze", action="append", default=[], choices=FREEZABLE,
         help="keep this part of the --init model as it is (repeatable)",
     )  # fmt: skip
@@ -57,6 +61,7 @@ def main() -> None:
         init=args.init,
         resume=args.resume,
         mosaic=not args.no_mosaic,
+        zoom=args.zoom,
         workers=1,
         lr0=args.lr0,
         warmup_epochs=args.warmup_epochs,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from monodist.errors import MonodistError
-from monodist.train.augment import AugmentConfig, copy_paste, kitti_strip
+from monodist.train.augment import AugmentConfig, copy_paste, kitti_strip, zoom_placement
 from monodist.train.data import BucketBatchSampler, KittiDataset
 from monodist.train.holdout import VAL_DRIVES, from_validation_drive, split_by_drive
 from monodist.train.pseudolabel import DONTCARE, FrameLabels, clip_stride, temporal_consistency
@@ -221,3 +221,34 @@ def test_kitti_strip_is_centred_on_the_vehicles_inside_the_frame() -> None:
     lower = cars + np.array([0, 300, 0, 300])
     assert kitti_strip((1280, 720), lower) == (720 - 386, 386)  # at the bottom
     assert kitti_strip((1242, 375), cars) == (0, 375)  # already KITTI-shaped: the whole frame
+
+
+def test_zoom_placement_makes_a_near_vehicle_of_a_far_one() -> None:
+    config = AugmentConfig()  # zoom_height (0.45, 1.0), zoom_max 2.0
+    car = np.array([[600, 180, 700, 280]], np.float32)  # 100 px tall in a 1242x375 frame
+    kitti_wh, canvas_wh = (1242, 375), (736, 224)
+    for seed in range(50):
+        placement = zoom_placement(np.random.default_rng(seed), kitti_wh, canvas_wh, car, config)
+        assert placement is not None and placement.sx <= 2.0
+        x1, y1, x2, y2 = placement.map_boxes(car)[0]
+        assert 0.45 * 224 - 1 <= y2 - y1 <= 200 + 1  # 200: the 2x cap
+        assert 0 <= (x1 + x2) / 2 <= 736 and 0 <= (y1 + y2) / 2 <= 224
+        # the enlarged frame covers the whole canvas: no grey border
+        assert placement.ox <= 0 and placement.ox + round(1242 * placement.sx) >= 736
+        assert placement.oy <= 0 and placement.oy + round(375 * placement.sy) >= 224
+    far = np.array([[600, 180, 620, 200]], np.float32)  # 20 px: not without a 5x blow-up
+    assert zoom_placement(np.random.default_rng(0), kitti_wh, canvas_wh, far, config) is None
+
+
+def test_dataset_zoom_shows_vehicles_near() -> None:
+    def tallest(augment: AugmentConfig) -> float:
+        dataset = KittiDataset(FIXTURE, ["000008"], augment=augment)
+        heights = []
+        for epoch in range(6):
+            dataset.set_epoch(epoch)
+            heights.append(float(dataset[0].targets[:, 4].max()))
+        return max(heights)
+
+    # 000008's nearest car is 182 of 375 rows: 109 of the canvas's 224 at the letterbox scale
+    assert tallest(AugmentConfig(zoom=0.0, scale=0.0)) < 115
+    assert tallest(AugmentConfig(zoom=1.0, scale=0.0)) > 160

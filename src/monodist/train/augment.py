@@ -30,6 +30,9 @@ class AugmentConfig:
     translate: float = 0.1  # random shift up to this fraction of the canvas
     mosaic: float = 0.0  # probability of a 4-image mosaic
     paste_max: int = 3  # copy-paste: up to this many vehicle crops per wide (KITTI-shaped) frame
+    zoom: float = 0.0  # probability of a near-vehicle zoom (`zoom_placement`) instead of mosaic
+    zoom_height: tuple[float, float] = (0.45, 1.0)  # the zoomed vehicle's height / canvas height
+    zoom_max: float = 2.0  # ... reached by enlarging the source frame at most this much
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,44 @@ def random_placement(
     r = base * rng.uniform(1 - config.scale, 1 + config.scale)
     tx, ty = rng.uniform(-config.translate, config.translate, 2) * (dw, dh)
     return _placement(src_wh, r, (dw - w * r) / 2 + tx, (dh - h * r) / 2 + ty)
+
+
+def zoom_placement(
+    rng: np.random.Generator,
+    src_wh: tuple[int, int],
+    dst_wh: tuple[int, int],
+    vehicle_xyxy: np.ndarray,
+    config: AugmentConfig,
+) -> Placement | None:
+    """A close-up: one of the frame's vehicles enlarged to near-vehicle size, or None.
+
+    Why: a vehicle beside or just ahead of the camera fills half the frame's height or more (a
+    truck alongside: all of it), but such boxes are rare in driving footage (1.3 % of the pool's
+    KITTI-shaped vehicle labels, 5 % of the validation drives'), and the shipped model boxed
+    only parts of them. A vehicle is drawn among those that reach `zoom_height` of the canvas
+    at a source enlargement of at most `zoom_max` (so it is not blown up from a few pixels), its
+    centre put at a random column (often cut by the canvas edge, as near vehicles are) and
+    about the middle row; the frame is kept covering the canvas where it can.
+    """
+    (w, h), (dw, dh) = src_wh, dst_wh
+    boxes = np.asarray(vehicle_xyxy, np.float64).reshape(-1, 4)
+    heights = boxes[:, 3] - boxes[:, 1]
+    lo, hi = config.zoom_height
+    candidates = np.flatnonzero(heights * config.zoom_max >= lo * dh)
+    if len(candidates) == 0:
+        return None
+    box = boxes[rng.choice(candidates)]
+    target = rng.uniform(lo, min(hi, (box[3] - box[1]) * config.zoom_max / dh)) * dh
+    r = target / (box[3] - box[1])
+    cx, cy = rng.uniform(0, dw), rng.uniform(0.35, 0.65) * dh
+    ox = cx - (box[0] + box[2]) / 2 * r
+    oy = cy - (box[1] + box[3]) / 2 * r
+    # keep the enlarged frame over the whole canvas along each axis it is large enough to cover
+    if w * r >= dw:
+        ox = min(0.0, max(dw - w * r, ox))
+    if h * r >= dh:
+        oy = min(0.0, max(dh - h * r, oy))
+    return _placement(src_wh, r, ox, oy)
 
 
 def place(image: np.ndarray, placement: Placement, canvas: np.ndarray) -> None:

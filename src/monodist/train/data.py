@@ -45,6 +45,7 @@ from monodist.train.augment import (
     mosaic_placements,
     place,
     random_placement,
+    zoom_placement,
 )
 
 
@@ -189,6 +190,7 @@ class KittiDataset(Dataset[Sample]):
         # vehicles (normalised xyxy rows), on frames of KITTI's wide shape only.
         self.paste_positions = paste_positions
         self._crops = _crop_bank(self.frames, self.classes) if paste_positions is not None else []
+        self._vehicle_ids = [i for i, name in enumerate(self.classes) if name in kitti.VEHICLES]
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -222,6 +224,8 @@ class KittiDataset(Dataset[Sample]):
             raise MonodistError(f"image is not {frame.size[0]}x{frame.size[1]}", path=frame.image)
         zoom = 1 + (self.augment.scale if self.augment else 0.0)  # random_placement's largest
         largest = self.letterbox_placement(index).sx * zoom
+        if self.augment and self.augment.zoom > 0:
+            largest = max(largest, self.augment.zoom_max)  # zoom_placement's, in source pixels
         if largest < 1:
             size = (round(frame.size[0] * largest), round(frame.size[1] * largest))
             # Validation frames are shrunk as `monodist.preprocess.letterbox` shrinks them at
@@ -246,11 +250,15 @@ class KittiDataset(Dataset[Sample]):
         canvas = np.full((height, width, 3), PAD_VALUE, np.uint8)
         aug = self.augment
         rng = np.random.default_rng([self.seed, self.epoch, index])
-        if aug is not None and aug.mosaic > 0 and rng.random() < aug.mosaic:
+        frame = self.frames[index]
+        zoom = None
+        if aug is not None and aug.zoom > 0 and rng.random() < aug.zoom:
+            vehicles = np.isin(frame.boxes.class_id, self._vehicle_ids)
+            zoom = zoom_placement(rng, frame.size, (width, height), frame.boxes.xyxy[vehicles], aug)
+        if zoom is None and aug is not None and aug.mosaic > 0 and rng.random() < aug.mosaic:
             boxes, class_id, ignore = self._mosaic(index, rng, canvas)
         else:
-            frame = self.frames[index]
-            placement = (
+            placement = zoom or (
                 self.letterbox_placement(index) if aug is None
                 else random_placement(rng, frame.size, (width, height), aug)
             )  # fmt: skip

@@ -95,6 +95,7 @@ class TrainConfig:
     warmup_bias_lr: float = 0.1
     augment: bool = True  # HSV jitter, horizontal flip, random scale and translate
     mosaic: bool = False
+    zoom: float = 0.0  # probability of a near-vehicle close-up per sample (augment.zoom_placement)
     assign: str = "ota"  # "ota" (YOLOv7) or "yolov5"
     box: float = 0.05
     obj: float = 0.7
@@ -420,7 +421,9 @@ def make_datasets(
     config: TrainConfig, train_ids: list[str], val_ids: list[str], stride: int
 ) -> tuple[KittiDataset, KittiDataset]:
     """Train (augmented) and val datasets on the same input rectangle."""
-    augment = AugmentConfig(mosaic=1.0 if config.mosaic else 0.0) if config.augment else None
+    augment = None
+    if config.augment:
+        augment = AugmentConfig(mosaic=1.0 if config.mosaic else 0.0, zoom=config.zoom)
     positions = None
     if config.paste_positions is not None:
         positions = read_paste_positions(config.paste_positions)
