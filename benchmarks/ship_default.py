@@ -8,7 +8,8 @@ weights in fp16 with the model and training config, no optimizer state: what `mo
 --init default` starts from).
 Then scores both ONNX files on each --val folder (by-drive validation frames) and writes the
 int8 model's loss to fp32, (AP50, AP70), the worst over the folders, into its metadata
-(`int8_loss`): `--precision auto` picks int8 only where that loss is within tolerance.
+(`int8_loss`; with Car IDF1 where a --val folder is a labelled sequence): `--precision auto`
+picks int8 only where that loss is within tolerance.
 
 Usage: python benchmarks/ship_default.py --weights /work/runs/default/best.pt
            --calib-images /work/cache/calib200 --val /work/cache/detector/val/object
@@ -39,26 +40,37 @@ from monodist.train.export import (
 TRAINING_DATA = (
     "12 labelled KITTI object frames (11 raw drives) + 1,363 frames pseudo-labelled by a "
     "COCO teacher ensemble (YOLOX-nano, NanoDet-m 416 and 320; monodist.train.pseudolabel; "
-    "benchmarks/detector_data.py), fine-tuned from the previous default (4-teacher labels); "
-    "validated on 5 other KITTI drives; non-commercial (KITTI CC BY-NC-SA 3.0 and others); "
-    "see models/README.md"
+    "benchmarks/detector_data.py), the 16:9 and 4:3 ones cut to KITTI-shaped strips "
+    "(benchmarks/kitti_strips.py); fine-tuned from the previous default with near-vehicle "
+    "close-ups (train_default.py --zoom 0.3); validated on 5 other KITTI drives; "
+    "non-commercial (KITTI CC BY-NC-SA 3.0 and others); see models/README.md"
 )
 
 
-def vehicle_ap(model: Path, data: Path) -> tuple[float, float]:
-    ap = evaluate(EvalConfig(data=data, model=model, threads=2)).detection
-    assert ap is not None
-    return ap["vehicle"]["ap50"], ap["vehicle"]["ap70"]
+def scores(model: Path, data: Path) -> tuple[float, ...]:
+    """Vehicle (AP50, AP70) on a validation folder, and Car IDF1 where it is a tracking one."""
+    result = evaluate(EvalConfig(data=data, model=model, threads=2))
+    assert result.detection is not None
+    ap = result.detection["vehicle"]
+    if result.tracking is None:
+        return ap["ap50"], ap["ap70"]
+    return ap["ap50"], ap["ap70"], result.tracking.acc["Car"].idf1()
 
 
-def int8_loss(fp32: Path, int8: Path, folders: list[Path]) -> tuple[float, float]:
-    """(AP50, AP70) of fp32 minus int8, the worst over the validation folders, rounded."""
-    losses = []
+LOSS_NAMES = ("AP50", "AP70", "Car IDF1")
+
+
+def int8_loss(fp32: Path, int8: Path, folders: list[Path]) -> tuple[float, ...]:
+    """(AP50, AP70[, Car IDF1]) of fp32 minus int8, the worst over the validation folders,
+    rounded; IDF1 where a folder is a labelled sequence (tracks count for `auto` too)."""
+    losses: list[tuple[float, ...]] = []
     for data in folders:
-        (f50, f70), (q50, q70) = vehicle_ap(fp32, data), vehicle_ap(int8, data)
-        print(f"{data}: vehicle AP50 / AP70 fp32 {f50:.3f} / {f70:.3f}, int8 {q50:.3f} / {q70:.3f}")
-        losses.append((f50 - q50, f70 - q70))
-    return (round(max(a for a, _ in losses), 4), round(max(b for _, b in losses), 4))
+        f, q = scores(fp32, data), scores(int8, data)
+        pairs = zip(LOSS_NAMES, f, q, strict=False)
+        print(f"{data}: " + ", ".join(f"{n} fp32 {a:.3f} int8 {b:.3f}" for n, a, b in pairs))
+        losses.append(tuple(a - b for a, b in zip(f, q, strict=True)))
+    width = max(map(len, losses))
+    return tuple(round(max(loss[i] for loss in losses if len(loss) > i), 4) for i in range(width))
 
 
 def main() -> None:
@@ -92,7 +104,8 @@ def main() -> None:
           f"{q.num_calib_images} calibration images")  # fmt: skip
     loss = int8_loss(fp32, int8, args.val)
     write_props(int8, replace(OnnxDetector(int8).metadata, int8_loss=loss).to_props())
-    print(f"{int8}: int8 loses {loss[0]:.3f} AP50 / {loss[1]:.3f} AP70 to fp32 (metadata)")
+    named = ", ".join(f"{v:.3f} {n}" for n, v in zip(LOSS_NAMES, loss, strict=False))
+    print(f"{int8}: int8 loses {named} to fp32 (metadata)")
     if args.int8_only:
         return
     ckpt = read_checkpoint(args.weights)

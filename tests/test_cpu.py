@@ -62,9 +62,22 @@ def test_auto_keeps_fp32_where_int8_is_less_accurate() -> None:
     assert choose_precision("int8", cpu, (0.5, 0.5)).label() == "int8 (asked for)"
 
 
+def test_auto_keeps_fp32_where_int8_breaks_tracks() -> None:
+    # the third value: Car IDF1 lost on a labelled sequence (an AP-equal copy can track worse)
+    cpu = CpuFeatures.from_cpuinfo(ZEN4)
+    assert choose_precision("auto", cpu, (0.0, 0.0, 0.02)).label() == "int8 (VNNI)"
+    tracks = choose_precision("auto", cpu, (-0.004, 0.004, 0.061))
+    assert tracks.label() == "fp32 (VNNI, but int8 loses 0.061 Car IDF1)"
+
+
 def test_int8_loss_travels_in_the_model_metadata() -> None:
     meta = ModelMetadata(names=("Car",), int8_loss=(0.008, 0.012))
     assert ModelMetadata.from_props(meta.to_props()) == meta
+    with_tracks = ModelMetadata(names=("Car",), int8_loss=(0.008, 0.012, 0.03))
+    assert ModelMetadata.from_props(with_tracks.to_props()) == with_tracks
+    props = meta.to_props() | {"int8_loss": "[0.1]"}
+    with pytest.raises(ValueError, match="1 values"):
+        ModelMetadata.from_props(props)
     assert ModelMetadata.from_props(ModelMetadata(names=("Car",)).to_props()).int8_loss is None
 
 

@@ -7,8 +7,8 @@ and weights (OpenVINO's "saturation issue"); the shipped int8 model has 7-bit we
 (onnxruntime's `reduce_range`), so a pair stays below 2 * 255 * 63 < 2^15 and the result is the
 same on both kinds, but the speed-up without VNNI is small (1.2-1.3x measured on a Skylake-class
 Xeon). So `auto` takes int8 only where VNNI makes it clearly faster, and only if the int8 model
-is as accurate as fp32: its metadata records the AP it loses on validation (measured when it was
-shipped), and more than INT8_TOLERANCE keeps fp32. Everywhere else, fp32.
+is as accurate as fp32: its metadata records the AP (and Car IDF1) it loses on validation
+(measured when it was shipped), and more than INT8_TOLERANCE keeps fp32. Everywhere else, fp32.
 
 The flags are read once per process from /proc/cpuinfo (Linux); elsewhere they are unknown and
 `auto` keeps fp32, the choice that is never less accurate.
@@ -25,7 +25,8 @@ from pathlib import Path
 RELEVANT_FLAGS: tuple[str, ...] = (
     "avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8",
 )  # fmt: skip
-INT8_TOLERANCE = (0.01, 0.02)  # AP50, AP70 an int8 model may lose to fp32 for auto to pick it
+# AP50, AP70 and Car IDF1 an int8 model may lose to fp32 for auto to pick it
+INT8_TOLERANCE = (0.01, 0.02, 0.02)
 VNNI_FLAGS = frozenset({"avx512_vnni", "avx_vnni", "amx_int8"})
 BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
 PRECISIONS: tuple[str, ...] = ("auto", "fp32", "int8")
@@ -89,13 +90,15 @@ class PrecisionChoice:
 
 
 def choose_precision(
-    requested: str, cpu: CpuFeatures, int8_loss: tuple[float, float] | None = None
+    requested: str, cpu: CpuFeatures, int8_loss: tuple[float, ...] | None = None
 ) -> PrecisionChoice:
     """`auto`: int8 where the CPU has VNNI and the int8 model is as accurate as fp32, else fp32;
     `fp32` / `int8`: as asked.
 
-    int8_loss is the (AP50, AP70) the int8 model loses to fp32 on validation (its metadata):
-    auto takes int8 only within INT8_TOLERANCE, so it never trades accuracy for speed. Without
+    int8_loss is the (AP50, AP70[, Car IDF1]) the int8 model loses to fp32 on validation (its
+    metadata): auto takes int8 only within INT8_TOLERANCE, so it never trades accuracy for
+    speed, and tracks count (videos are tracked by default): a copy can keep fp32's AP and
+    still break more tracks, since the tracker starts them at a fixed score. Without
     VNNI int8 runs barely faster than fp32 (1.15x on a Skylake-class Xeon), so fp32 there.
     """
     if requested not in PRECISIONS:
@@ -106,7 +109,9 @@ def choose_precision(
         return PrecisionChoice("fp32", "no VNNI")
     if int8_loss is None:
         return PrecisionChoice("fp32", "VNNI, int8 accuracy not measured")
-    ap50, ap70 = int8_loss
+    ap50, ap70, *tracks = int8_loss
     if ap50 > INT8_TOLERANCE[0] or ap70 > INT8_TOLERANCE[1]:
         return PrecisionChoice("fp32", f"VNNI, but int8 loses {ap50:.3f} AP50 / {ap70:.3f} AP70")
+    if tracks and tracks[0] > INT8_TOLERANCE[2]:
+        return PrecisionChoice("fp32", f"VNNI, but int8 loses {tracks[0]:.3f} Car IDF1")
     return PrecisionChoice("int8", "VNNI")

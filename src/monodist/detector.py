@@ -55,8 +55,8 @@ def default_model_path(precision: str = "fp32") -> Path | None:
     return shipped_model("default-int8.onnx" if precision == "int8" else "default.onnx")
 
 
-def int8_loss_of(model: Path) -> tuple[float, float] | None:
-    """The (AP50, AP70) an int8 model loses to fp32 on validation, from its metadata.
+def int8_loss_of(model: Path) -> tuple[float, ...] | None:
+    """The (AP50, AP70[, Car IDF1]) an int8 model loses to fp32 on validation, from its metadata.
 
     Read from the file's protobuf, not through an onnxruntime session: `--precision auto`
     asks this at every start on VNNI CPUs, and a session costs 0.17 s against 2 ms.

@@ -28,8 +28,9 @@ class ModelMetadata:
     monodist_version: str = ""
     format: str = FORMAT
     # int8 copies only: (AP50, AP70) that fp32 scores above this model on the validation frames
-    # it was shipped with; None where nobody measured it. `--precision auto` reads it.
-    int8_loss: tuple[float, float] | None = None
+    # it was shipped with, and where a labelled sequence was among them, the Car IDF1 its
+    # tracks lose as a third value; None where nobody measured it. `--precision auto` reads it.
+    int8_loss: tuple[float, ...] | None = None
 
     def to_props(self) -> dict[str, str]:
         """Metadata as ONNX `metadata_props` strings (JSON encoded)."""
@@ -45,8 +46,10 @@ class ModelMetadata:
         if "strides" in values:
             values["strides"] = tuple(int(s) for s in values["strides"])
         if values.get("int8_loss") is not None:
-            ap50, ap70 = values["int8_loss"]
-            values["int8_loss"] = (float(ap50), float(ap70))
+            loss = tuple(float(v) for v in values["int8_loss"])
+            if len(loss) not in (2, 3):
+                raise ValueError(f"int8_loss has {len(loss)} values, not 2 or 3")
+            values["int8_loss"] = loss
         return cls(**values)
 
 
