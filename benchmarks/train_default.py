@@ -8,7 +8,8 @@ its frames at (736x224 for KITTI, 672x384 for 16:9, ...). A session that stops m
 with `--resume`.
 
 Usage: python benchmarks/train_default.py --data /work/cache/detector --out /work/runs/default
-           [--init models/default.pt] [--epochs 10] [--lr0 0.01] [--no-mosaic] [--resume]
+           [--init models/default.pt] [--epochs 10] [--lr0 0.01] [--no-mosaic] [--zoom P]
+           [--seed N] [--resume]
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ def main() -> None:
     parser.add_argument("--lr0", type=float, default=0.01, help="peak learning rate")
     parser.add_argument("--warmup-epochs", type=float, default=1.0)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0, help="loader order and augmentation draws")
     parser.add_argument(
         "--imgsz", type=int, default=640,
         help="input size as `detect --imgsz` takes it (640: KITTI at 736x224, 16:9 at 672x384)",
@@ -62,6 +64,7 @@ def main() -> None:
         resume=args.resume,
         mosaic=not args.no_mosaic,
         zoom=args.zoom,
+        seed=args.seed,
         workers=1,
         lr0=args.lr0,
         warmup_epochs=args.warmup_epochs,
