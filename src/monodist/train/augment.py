@@ -96,11 +96,12 @@ def zoom_placement(
 
     Why: a vehicle beside or just ahead of the camera fills half the frame's height or more (a
     truck alongside: all of it), but such boxes are rare in driving footage (1.3 % of the pool's
-    KITTI-shaped vehicle labels, 5 % of the validation drives'), and the shipped model boxed
-    only parts of them. A vehicle is drawn among those that reach `zoom_height` of the canvas
-    at a source enlargement of at most `zoom_max` (so it is not blown up from a few pixels), its
-    centre put at a random column (often cut by the canvas edge, as near vehicles are) and
-    about the middle row; the frame is kept covering the canvas where it can.
+    KITTI-shaped vehicle labels, 5 % of the validation drives'), and the model trained without
+    close-ups boxed only parts of them (models/README.md). A vehicle is drawn among those that
+    reach `zoom_height` of the canvas at a source enlargement of at most `zoom_max` (so it is
+    not blown up from a few pixels), its centre put at a random column (often cut by the
+    canvas edge, as near vehicles are) and about the middle row; the frame is kept covering
+    the canvas where it can.
     """
     (w, h), (dw, dh) = src_wh, dst_wh
     boxes = np.asarray(vehicle_xyxy, np.float64).reshape(-1, 4)
