@@ -161,7 +161,7 @@ def test_temporal_consistency_keeps_dontcare_and_does_not_bridge_it() -> None:
 
 
 @pytest.mark.usefixtures("one_torch_thread")
-def test_train_cli_validates_on_another_folder_with_copy_paste(tmp_path: Path) -> None:
+def test_train_cli_validates_on_another_folder_with_copy_paste_and_zoom(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
     from monodist.cli import app
@@ -171,15 +171,18 @@ def test_train_cli_validates_on_another_folder_with_copy_paste(tmp_path: Path) -
     positions.write_text("0.40 0.50 0.48 0.75\n0.60 0.50 0.66 0.70\n")
     out = tmp_path / "run"
     args = ["train", "--data", str(FIXTURE), "--val-data", str(FIXTURE), "--paste-positions",
-            str(positions), "--epochs", "1", "--batch", "2", "--imgsz", "256", "--workers", "0",
-            "--out", str(out), "-q"]  # fmt: skip
+            str(positions), "--zoom", "0.5", "--epochs", "1", "--batch", "2", "--imgsz", "256",
+            "--workers", "0", "--out", str(out), "-q"]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert (out / "val.txt").read_text().split() == ["000001", "000008"]
-    metrics = load_checkpoint(out / "best.pt")["metrics"]
-    assert {"AP50/vehicle", "AP70/vehicle", "mAP50"} <= set(metrics)
+    checkpoint = load_checkpoint(out / "best.pt")
+    assert {"AP50/vehicle", "AP70/vehicle", "mAP50"} <= set(checkpoint["metrics"])
+    assert checkpoint["config"]["train"]["zoom"] == 0.5
     bad = CliRunner().invoke(app, [*args[:5], "--paste-positions", str(tmp_path / "none.txt")])
     assert bad.exit_code == 2
+    bad = CliRunner().invoke(app, [*args[:5], "--zoom", "1.5"])
+    assert bad.exit_code == 2 and "--zoom" in bad.output
 
 
 def test_init_default_is_the_shipped_fine_tunable_checkpoint() -> None:

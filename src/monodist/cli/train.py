@@ -106,6 +106,15 @@ def train(
         bool | None,
         typer.Option("--mosaic/--no-mosaic", help="Mosaic. Default: off.", rich_help_panel=INPUT),
     ] = None,
+    zoom: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            rich_help_panel=INPUT,
+            help="Share of samples shown as a near-vehicle close-up, not a mosaic. Default: 0.",
+        ),
+    ] = None,
     paste_positions: Annotated[
         Path | None,
         typer.Option(
@@ -206,6 +215,7 @@ def train(
             "lr0": lr0,
             "augment": augment,
             "mosaic": mosaic,
+            "zoom": zoom,
             "assign": None if assign is None else assign.value,
             "val_every": val_every,
             "val_data": val_data,
