@@ -39,7 +39,6 @@ from monodist.evaluate import (
 from monodist.postprocess import batched_nms
 from monodist.preprocess import letterbox_shape
 
-VEHICLES = ("Car", "Van", "Truck")
 HEIGHTS = (0.0, 25.0, 40.0, 80.0, np.inf)  # px; KITTI's moderate and easy minima: 25, 40
 SCORE = 0.25  # what detect keeps by default
 
@@ -53,7 +52,7 @@ def found_by_height(
     vehicle_ids = model_class_groups(runs[0].names, ("vehicle",))["vehicle"] if runs else []
     for dets, frame in zip(runs, frames, strict=True):
         mine = dets[(dets.score >= SCORE) & np.isin(dets.class_id, vehicle_ids)]
-        truth = np.array([o.bbox for o in frame.objects if o.type in VEHICLES]).reshape(-1, 4)
+        truth = np.array([o.bbox for o in frame.objects if o.type in kitti.VEHICLES]).reshape(-1, 4)
         labels = np.array([o.bbox for o in frame.objects]).reshape(-1, 4)  # DontCare too
         regions = ground_truth(frame.objects, "vehicle").ignore_regions  # DontCare, as the AP
         band = np.searchsorted(HEIGHTS, truth[:, 3] - truth[:, 1], side="right") - 1

@@ -27,14 +27,13 @@ from monodist import kitti
 from monodist.train.augment import clip_boxes, kitti_strip
 from monodist.train.data import WIDE_ASPECT
 
-VEHICLES = ("Car", "Van", "Truck")
 MIN_VISIBLE = 0.6  # a label keeps its (clipped) box when this much of its height is inside
 
 
 def strip_sample(image: np.ndarray, objects: list[kitti.KittiObject]):
     """The strip of one sample and its labels."""
     h, w = image.shape[:2]
-    vehicles = np.array([o.bbox for o in objects if o.type in VEHICLES]).reshape(-1, 4)
+    vehicles = np.array([o.bbox for o in objects if o.type in kitti.VEHICLES]).reshape(-1, 4)
     top, height = kitti_strip((w, h), vehicles)
     boxes = np.array([o.bbox for o in objects], np.float32).reshape(-1, 4) - [0, top, 0, top]
     clipped, keep, cut = clip_boxes(boxes, (w, height), min_size=1.0, min_visible=MIN_VISIBLE)

@@ -189,8 +189,9 @@ class KittiDataset(Dataset[Sample]):
         # Copy-paste: vehicle crops of this dataset's own frames, pasted where KITTI labels put
         # vehicles (normalised xyxy rows), on frames of KITTI's wide shape only.
         self.paste_positions = paste_positions
-        self._crops = _crop_bank(self.frames, self.classes) if paste_positions is not None else []
         self._vehicle_ids = [i for i, name in enumerate(self.classes) if name in kitti.VEHICLES]
+        pasting = paste_positions is not None
+        self._crops = _crop_bank(self.frames, self._vehicle_ids) if pasting else []
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -361,10 +362,9 @@ CROP_BORDER_PX = 3  # ... and this far from the image border (not cut off)
 
 
 def _crop_bank(
-    frames: Sequence[Frame], classes: tuple[str, ...]
+    frames: Sequence[Frame], vehicle_ids: Sequence[int]
 ) -> list[tuple[int, np.ndarray, int]]:
     """Every whole vehicle target of the frames: (frame index, xyxy, class id)."""
-    vehicle_ids = {i for i, name in enumerate(classes) if name in kitti.VEHICLES}
     bank = []
     for index, frame in enumerate(frames):
         w, h = frame.size
