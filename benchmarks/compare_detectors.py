@@ -23,6 +23,7 @@ Usage: python benchmarks/compare_detectors.py --data VAL/object --data VAL/track
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -65,15 +66,25 @@ def scored(
     model: Path, data: Path, imgsz: int | None, threads: int
 ) -> tuple[list[Detections], EvalResult]:
     """`monodist eval`'s own pass over `data` (its tracks too), keeping each frame's boxes."""
-    detector = OnnxDetector(model, imgsz=imgsz, conf=AP_CONF, iou=AP_NMS_IOU, threads=threads)
-    runs: list[Detections] = []
-
-    def recorded(image: np.ndarray) -> Detections:
-        runs.append(detector(image))
-        return runs[-1]
-
+    detector = Recorded(OnnxDetector(model, imgsz=imgsz, conf=AP_CONF, threads=threads))
     config = EvalConfig(data, model=model, imgsz=imgsz, threads=threads)
-    return runs, evaluate(config, detector=recorded)
+    return detector.runs, evaluate(config, detector=detector)
+
+
+class Recorded:
+    """The model as `evaluate` runs it (AP's boxes, and detect's for the tracks, from one run),
+    keeping each frame's AP boxes for the resamples."""
+
+    def __init__(self, detector: OnnxDetector) -> None:
+        self.detector, self.runs = detector, []
+
+    def __call__(self, image: np.ndarray) -> Detections:
+        return self.detect_at(image, (AP_NMS_IOU,))[0]
+
+    def detect_at(self, image: np.ndarray, ious: Sequence[float]) -> list[Detections]:
+        dets = self.detector.detect_at(image, ious)
+        self.runs.append(dets[0])  # evaluate asks for AP's IoU first
+        return dets
 
 
 def compare(

@@ -23,7 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -41,14 +41,18 @@ GROUPS = ("vehicle", "Car", "Pedestrian", "Cyclist")
 
 
 class Timed:
-    """A detector callable that adds up its own time per call."""
+    """The model as `evaluate` runs it (AP's boxes and detect's from one run), adding up its
+    time per frame."""
 
-    def __init__(self, run: Callable[[np.ndarray], Detections]) -> None:
-        self.run, self.seconds, self.calls = run, 0.0, 0
+    def __init__(self, model: OnnxDetector) -> None:
+        self.model, self.seconds, self.calls = model, 0.0, 0
 
     def __call__(self, image: np.ndarray) -> Detections:
+        return self.detect_at(image, (AP_NMS_IOU,))[0]
+
+    def detect_at(self, image: np.ndarray, ious: Sequence[float]) -> list[Detections]:
         start = time.perf_counter()
-        out = self.run(image)
+        out = self.model.detect_at(image, ious)
         self.seconds += time.perf_counter() - start
         self.calls += 1
         return out
@@ -164,7 +168,7 @@ def main() -> None:
             parser.error(f"--ensemble: no teacher named {', '.join(sorted(unknown))}")
     rows = []
     for path in models:
-        model = Timed(OnnxDetector(path, conf=AP_CONF, iou=AP_NMS_IOU, threads=args.threads))
+        model = Timed(OnnxDetector(path, conf=AP_CONF, threads=args.threads))
         rows.append(row(path.name, score(val, path.name, model), model.ms))
     if runs is not None:
         for teacher in runs.teachers:
@@ -185,7 +189,7 @@ def main() -> None:
         labelled = evaluate(EvalConfig(data=seq, gt_boxes=True, classes=CLASSES, track=True))
         tracking.append({"boxes": "labelled", **_idf1(labelled)})
         for path in models:
-            model = OnnxDetector(path, conf=AP_CONF, iou=AP_NMS_IOU, threads=args.threads)
+            model = OnnxDetector(path, conf=AP_CONF, threads=args.threads)
             tracking.append({"boxes": path.name, **_idf1(score(seq, path.name, model))})
         print(f"\n{seq} (sequence 0002, 91 frames), tracker on each detector's boxes\n")
         print("| boxes | Car IDF1 | Car MOTA | ID switches | vehicle AP50 (AP70) |")

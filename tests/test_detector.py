@@ -11,6 +11,7 @@ import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -112,6 +113,21 @@ def test_conf_nms_classes_and_max_det(tmp_path: Path) -> None:
     assert OnnxDetector(path, classes=["Person"])(KITTI_FRAME).class_names == ["person"]
     with pytest.raises(MonodistError, match=r"unknown class 'bus'.*car, person"):
         OnnxDetector(path, classes=["bus"])
+
+
+def test_detect_at_gives_each_nms_iou_from_one_model_run(tmp_path: Path) -> None:
+    # a second car overlapping the first at IoU 0.52: NMS 0.6 keeps both, NMS 0.45 the first
+    path = make_model(tmp_path / "m.onnx", [CAR, [0.58, 0.5, 0.25, 0.5, 0.8, 0.8, 0.1]])
+    for tta in (False, True):
+        detector = OnnxDetector(path, iou=0.6, tta=tta)
+        with mock.patch.object(detector, "infer", wraps=detector.infer) as infer:
+            loose, strict = detector.detect_at(KITTI_FRAME, (0.6, 0.45))
+        assert infer.call_count == 1 + tta
+        assert len(loose) == 2 + tta and len(strict) == 1  # tta: the mirror's duplicate too
+        for iou, dets in ((0.6, loose), (0.45, strict)):
+            alone = OnnxDetector(path, iou=iou, tta=tta)(KITTI_FRAME)
+            np.testing.assert_array_equal(dets.xyxy, alone.xyxy)
+            np.testing.assert_array_equal(dets.score, alone.score)
 
 
 def test_tta_fuses_the_mirrored_pass_back_onto_the_frame(tmp_path: Path) -> None:

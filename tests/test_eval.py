@@ -26,7 +26,7 @@ from monodist.evaluate import (
     match_detections,
     resampled_detection_ap,
 )
-from test_pipeline import FAKE_NAMES, KITTI_CALIB, write_fake_model
+from test_pipeline import FAKE_NAMES, FAKE_ROWS, KITTI_CALIB, write_fake_model
 
 runner = CliRunner()
 FIXTURE = Path(__file__).parent / "data" / "kitti"
@@ -350,9 +350,11 @@ def test_config_needs_one_mode() -> None:
         EvalConfig(FIXTURE)
 
 
-def _fake_model_tracking_run(tmp_path: Path, second: str, *extra: str) -> tuple[dict, Result]:
+def _fake_model_tracking_run(
+    tmp_path: Path, second: str, *extra: str, rows: np.ndarray = FAKE_ROWS
+) -> tuple[dict, Result]:
     """4 frames labelled with a Car and, where the fake model finds its Van, a `second` label;
-    monodist eval of the fake model on them: (the JSON report, the CLI result)."""
+    monodist eval of the fake model (its `rows`) on them: (the JSON report, the CLI result)."""
     data = tmp_path / "tracking"
     (data / "image_02" / "0001").mkdir(parents=True)
     (data / "label_02").mkdir()
@@ -365,7 +367,7 @@ def _fake_model_tracking_run(tmp_path: Path, second: str, *extra: str) -> tuple[
         lines.append(f"{k} 0 {label('Car', (240, 48, 400, 144), 20.0)}")
         lines.append(f"{k} 1 {label(second, (96, 96.0, 160, 134.4), 30.0)}")
     (data / "label_02" / "0001.txt").write_text("".join(lines))
-    model = write_fake_model(tmp_path / "fake.onnx")
+    model = write_fake_model(tmp_path / "fake.onnx", rows)
     out = tmp_path / "eval.json"
     result = eval_cli(
         "--data", data, "--model", model, "--classes", "car,van", "--json", out, *extra
@@ -385,6 +387,22 @@ def test_tracking_layout_with_images_and_a_model(tmp_path: Path) -> None:
     assert "Tracking (labelled tracks" in result.stdout
     assert "ap50_interval" not in report["detection"]["Car"] and "mota_interval" not in car
     assert "idf1_interval" not in car
+
+
+def test_tracks_are_scored_on_the_boxes_detect_gives(tmp_path: Path) -> None:
+    """A second box on the Car (IoU 0.52 with the first, score 0.7): AP ranks the boxes of NMS
+    0.6, which keeps it (a false positive below the true one: AP50 still 1); the tracks are
+    those of detect's NMS 0.45, which drops it. At --iou 0.6 it starts a false track."""
+    duplicate = [0.58, 0.50, 0.25, 0.50, 0.7, 1, 0, 0, 0, 0]
+    rows = np.vstack([FAKE_ROWS, np.array([duplicate], np.float32)])
+    report, _ = _fake_model_tracking_run(tmp_path / "a", "Van", rows=rows)
+    assert report["detection"]["Car"]["ap50"] == 1.0
+    assert report["tracking"]["Car"]["mota"] == pytest.approx(0.75)  # as without the duplicate
+    assert report["config"]["iou"] == 0.45
+    report, _ = _fake_model_tracking_run(tmp_path / "b", "Van", "--iou", "0.6", rows=rows)
+    assert report["detection"]["Car"]["ap50"] == 1.0
+    # frame 0: no confirmed track (a miss); frames 1-3: the duplicate's track is a false one
+    assert report["tracking"]["Car"]["mota"] == pytest.approx(1 - (1 + 3) / 4)
 
 
 def test_intervals_need_more_frames_than_one_block(tmp_path: Path) -> None:

@@ -70,7 +70,8 @@ def test_eval_pred_of_saved_labels_equals_eval_model(tmp_path: Path) -> None:
     labels = out / "labels" / "image_2"
     assert sorted(p.name for p in labels.iterdir()) == ["000846.txt", "001206.txt"]
     by_model, by_pred = tmp_path / "model.json", tmp_path / "pred.json"
-    assert cli("eval", "--data", VAL, "--json", by_model, "-q").exit_code == 0
+    # its distances on the boxes of the saved labels' NMS (eval's default is detect's 0.45)
+    assert cli("eval", "--data", VAL, "--iou", "0.6", "--json", by_model, "-q").exit_code == 0
     result = cli("eval", "--data", VAL, "--pred", labels, "--json", by_pred, "-q")
     assert result.exit_code == 0, result.output
     model, pred = json.loads(by_model.read_text()), json.loads(by_pred.read_text())

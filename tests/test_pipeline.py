@@ -40,20 +40,20 @@ FAKE_ROWS = np.array(
 )
 
 
-def write_fake_model(path: Path) -> Path:
-    """A tiny ONNX with the monodist contract: `images` (B, 3, H, W) -> `output` (B, 3, 10).
+def write_fake_model(path: Path, rows: np.ndarray = FAKE_ROWS) -> Path:
+    """A tiny ONNX with the monodist contract: `images` (B, 3, H, W) -> `output` (B, N, 10).
 
-    The output ignores the pixels: FAKE_ROWS scaled by the input size, so every frame gets the
-    same two boxes (in input proportions) and the CSV contents are known in advance.
+    The output ignores the pixels: `rows` (FAKE_ROWS) scaled by the input size, so every frame
+    gets the same boxes (in input proportions) and the CSV contents are known in advance.
     """
     onnx = pytest.importorskip("onnx")
     from onnx import TensorProto, helper, numpy_helper
 
-    n, width = FAKE_ROWS.shape
+    n, width = rows.shape
     consts = {
         "idx_whwh": np.array([3, 2, 3, 2], np.int64),  # (W, H, W, H) from the input shape
         "ones": np.ones(width - 4, np.float32),
-        "rows": FAKE_ROWS,
+        "rows": rows,
         "axis0": np.array([0], np.int64),
         "idx_b": np.array([0], np.int64),
         "n_width": np.array([n, width], np.int64),

@@ -316,6 +316,15 @@ class OnnxDetector:
         """One (H, W, 3) uint8 BGR frame -> its boxes in frame pixels, clipped to the frame."""
         return self.detect_tensor(*self.preprocess(frame_bgr))
 
+    def detect_at(self, frame_bgr: np.ndarray, ious: Sequence[float]) -> list[Detections]:
+        """The frame's boxes after NMS at each IoU of `ious`, from one model run.
+
+        `monodist eval` ranks every box at NMS 0.6 for AP and scores distances and tracks on the
+        boxes `detect` would give (NMS 0.45): a looser NMS keeps near-duplicate boxes that start
+        tracks of their own, so tracks scored on AP's boxes are not the tracks users get.
+        """
+        return self._detect_tensor_at(*self.preprocess(frame_bgr), ious)
+
     def preprocess(self, frame_bgr: np.ndarray) -> tuple[np.ndarray, Letterbox]:
         """The frame letterboxed into this model's input tensor, and how (no model run: the
         detect loop does this in its reader thread, for the next frame, while the model runs)."""
@@ -323,12 +332,26 @@ class OnnxDetector:
 
     def detect_tensor(self, tensor: np.ndarray, box: Letterbox) -> Detections:
         """The boxes of a `preprocess`ed frame, in frame pixels, clipped to the frame."""
-        xyxy, score, class_id = self._boxes(tensor)  # network pixels
-        if self.tta:
-            # the padding is centred, so the mirrored tensor is the mirrored frame's letterbox
-            # (to a pixel); its boxes are flipped back in the same tensor's pixels, exactly
-            mirrored = self._boxes(np.ascontiguousarray(tensor[..., ::-1]))
-            fused = flip_fused((xyxy, score, class_id), mirrored, tensor.shape[-1], self.max_det)
+        return self._detect_tensor_at(tensor, box, (self.iou,))[0]
+
+    def _detect_tensor_at(
+        self, tensor: np.ndarray, box: Letterbox, ious: Sequence[float]
+    ) -> list[Detections]:
+        plain = self._candidates(tensor)  # network pixels
+        # the padding is centred, so the mirrored tensor is the mirrored frame's letterbox (to a
+        # pixel); its boxes are flipped back in the same tensor's pixels, exactly
+        mirrored = self._candidates(np.ascontiguousarray(tensor[..., ::-1])) if self.tta else None
+        return [self._finish(plain, mirrored, box, iou) for iou in ious]
+
+    def _finish(
+        self, plain: Boxes, mirrored: Boxes | None, box: Letterbox, iou: float
+    ) -> Detections:
+        """NMS at `iou` (and the flip fusion), in frame pixels, clipped to the frame."""
+        xyxy, score, class_id = self._nms(plain, iou)
+        if mirrored is not None:
+            fused = flip_fused(
+                (xyxy, score, class_id), self._nms(mirrored, iou), box.input_hw[1], self.max_det
+            )
             sure = fused[1] >= self.conf  # a box of one pass only has half its score
             xyxy, score, class_id = (a[sure] for a in fused)
         boxes = box.to_frame(xyxy)
@@ -341,8 +364,8 @@ class OnnxDetector:
         noise = self._box_noise.log_std(dets.height * box.scale)
         return dets.with_data(box_log_std=noise.astype(np.float32))
 
-    def _boxes(self, tensor: np.ndarray) -> Boxes:
-        """One model run on a letterboxed (1, 3, H, W) tensor: its boxes after NMS, best first."""
+    def _candidates(self, tensor: np.ndarray) -> Boxes:
+        """One model run on a letterboxed (1, 3, H, W) tensor: its boxes above conf, before NMS."""
         rows = self.infer(tensor)[0]  # (N, 5 + nc)
         self._check_width(rows.shape[-1])
         rows = rows.astype(np.float32, copy=False)  # fp16 models
@@ -353,7 +376,12 @@ class OnnxDetector:
         if len(score) > MAX_NMS:
             best = np.argpartition(-score, MAX_NMS)[:MAX_NMS]
             xyxy, score, class_id = xyxy[best], score[best], class_id[best]
-        keep = batched_nms(xyxy, score, class_id, self.iou)[: self.max_det]
+        return xyxy, score, class_id
+
+    def _nms(self, boxes: Boxes, iou: float) -> Boxes:
+        """The boxes NMS at `iou` keeps, best first, at most max_det."""
+        xyxy, score, class_id = boxes
+        keep = batched_nms(xyxy, score, class_id, iou)[: self.max_det]
         return xyxy[keep], score[keep], class_id[keep]
 
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from itertools import compress, groupby
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -79,7 +80,8 @@ def group_members(group: str) -> tuple[str, ...]:
 class EvalConfig:
     """What `monodist eval` measures; saved as the "config" of the JSON report.
 
-    conf: score threshold of the detections whose distances are scored (AP uses every box).
+    conf: score threshold of the detections whose distances and tracks are scored (AP ranks
+    every box). iou: their NMS IoU, `detect --iou`'s; AP ranks the boxes of NMS 0.6.
     """
 
     data: Path
@@ -94,6 +96,7 @@ class EvalConfig:
     camera_height_m: float | None = None
     distance_model: Path | None = None  # a train-distance regressor for learned and fused
     conf: float = 0.25
+    iou: float = 0.45
     imgsz: int | None = None
     tta: bool = False  # the detector also runs the mirrored frame (monodist.detector.flip_fused)
     threads: int | None = None
@@ -114,6 +117,8 @@ class EvalConfig:
             raise MonodistError(
                 f"unknown classes {unknown}; KITTI classes: {', '.join(kitti.DEFAULT_CLASSES)}"
             )
+        if not 0.0 <= self.iou <= 1.0:
+            raise MonodistError(f"--iou must lie in [0, 1], got {self.iou:g}")
         if not self.fps > 0:
             raise MonodistError(f"--fps must be positive, got {self.fps:g}")
         if not self.max_depth_m > 0:
@@ -441,7 +446,10 @@ def evaluate(
     """Run the evaluation `config` describes. `progress` may wrap the frame list (a tqdm bar).
 
     `detector` (a BGR image -> Detections callable, run at the AP thresholds) replaces
-    `config.model`, so any detector (a teacher, an ensemble) is scored by the same code.
+    `config.model`, so any detector (a teacher, an ensemble) is scored by the same code; its
+    boxes above `config.conf` are also the ones whose distances and tracks are scored. One with
+    a `detect_at(image, ious)` method (`OnnxDetector`, the model) gives, from the same run, the
+    boxes of NMS at `config.iou` for those, as `detect` gives them.
     """
     start = time.perf_counter()
     layout = kitti.find_layout(config.data)
@@ -464,6 +472,10 @@ def evaluate(
             threads=config.threads,
             device=config.device,
         )
+    # a model gives the boxes at AP's and at detect's NMS IoU from one run (OnnxDetector.detect_at)
+    detect_at = getattr(detector, "detect_at", None)
+    if detect_at is not None:
+        detect_at = partial(detect_at, ious=(AP_NMS_IOU, config.iou))
     preds = None  # frame key -> its detections, with --pred: all read (and checked) up front
     if config.pred is not None:
         from monodist.io.kitti_results import read_results, result_files
@@ -497,7 +509,8 @@ def evaluate(
             wh = _frame_size(frame, intrinsics)
         else:
             if preds is not None:
-                dets, wh = preds[frame.key], (0, 0)
+                dets = scored_dets = preds[frame.key]
+                wh = (0, 0)
             else:
                 assert frame.image is not None  # labelled_frames(need_images=True)
                 image = read_image(frame.image)
@@ -505,10 +518,13 @@ def evaluate(
                 # a label of another image size would score as misses and false positives
                 label = _label_file(config.data, layout, frame.key)
                 kitti.check_boxes_inside(frame.objects, wh, label, frame.image)
-                dets = detector(image)  # type: ignore[misc]
+                if detect_at is not None:
+                    dets, scored_dets = detect_at(image)
+                else:
+                    dets = scored_dets = detector(image)  # type: ignore[misc]
             all_dets.append(dets)
             all_objects.append(frame.objects)
-            boxes = dets[dets.score >= config.conf]
+            boxes = scored_dets[scored_dets.score >= config.conf]
             matched = match_detections(boxes, np.array([o.bbox for o in labelled]))
         if preds is not None:
             results = {PRED_METHOD: boxes}

@@ -132,10 +132,21 @@ def eval_(
             callback=finite,
             min=0.0,
             max=1.0,
-            help="Score threshold of the detections whose distances are scored.",
+            help="Score threshold of the detections whose distances and tracks are scored.",
             rich_help_panel=MODEL,
         ),
     ] = 0.25,
+    iou: Annotated[
+        float,
+        typer.Option(
+            callback=finite,
+            min=0.0,
+            max=1.0,
+            help="NMS IoU of the detections whose distances and tracks are scored, as detect's "
+            "--iou (AP ranks the boxes of NMS 0.6).",
+            rich_help_panel=MODEL,
+        ),
+    ] = 0.45,
     imgsz: Annotated[
         int | None,
         typer.Option(
@@ -219,6 +230,7 @@ def eval_(
             camera_height_m=camera_height,
             distance_model=distance_model,
             conf=conf,
+            iou=iou,
             imgsz=imgsz,
             tta=tta,
             threads=threads,
