@@ -16,6 +16,9 @@ Usage: python benchmarks/ship_default.py --weights /work/runs/default/best.pt
            [--val /work/cache/detector/val/tracking] [--models models]
        python benchmarks/ship_default.py --int8-only --calib-images ... --val ...
            (re-quantise the shipped default.onnx, e.g. after a change of the quantiser)
+       python benchmarks/ship_default.py --loss-only --val ... [--val ...]
+           (re-measure the shipped int8 copy's loss into its metadata, e.g. after a change of
+           how eval scores, or on a CPU with VNNI, the kind `auto` runs int8 on)
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from pathlib import Path
 
 import torch
 
+from monodist.cpu import cpu_features
 from monodist.detector import OnnxDetector
 from monodist.evaluate import EvalConfig, evaluate
 from monodist.metadata import write_props
@@ -80,7 +84,10 @@ def main() -> None:
     weights.add_argument(
         "--int8-only", action="store_true", help="re-quantise the shipped default.onnx only"
     )
-    parser.add_argument("--calib-images", type=Path, required=True)
+    weights.add_argument(
+        "--loss-only", action="store_true", help="re-measure the shipped int8 copy's loss only"
+    )
+    parser.add_argument("--calib-images", type=Path)
     parser.add_argument("--val", type=Path, action="append", required=True)
     parser.add_argument("--models", type=Path, default=Path("models"))
     parser.add_argument(
@@ -92,21 +99,25 @@ def main() -> None:
         help="correct the int8 copy's biases for the mean shift quantisation causes",
     )  # fmt: skip
     args = parser.parse_args()
+    if args.calib_images is None and not args.loss_only:
+        parser.error("--calib-images is required to quantise")
     quantize = {"calibration": args.calibration, "bias_correction": args.bias_correction}
     fp32, int8 = args.models / "default.onnx", args.models / "default-int8.onnx"
-    if not args.int8_only:
+    if args.weights is not None:
         report = export_from_checkpoint(args.weights, None, fp32, training_data=TRAINING_DATA)
         worst = max(p.max_rel_diff for p in report.parity)
         print(f"{report.path}: {report.file_bytes:,} bytes, max relative difference to PyTorch "
               f"{worst:.1e}")  # fmt: skip
-    q = quantize_int8(fp32, int8, _calibration_images(args.calib_images), **quantize)
-    print(f"{q.path}: {q.int8_ms:.1f} ms vs {q.fp32_ms:.1f} ms fp32 at {q.timing_hw}, "
-          f"{q.num_calib_images} calibration images")  # fmt: skip
+    if not args.loss_only:
+        q = quantize_int8(fp32, int8, _calibration_images(args.calib_images), **quantize)
+        print(f"{q.path}: {q.int8_ms:.1f} ms vs {q.fp32_ms:.1f} ms fp32 at {q.timing_hw}, "
+              f"{q.num_calib_images} calibration images")  # fmt: skip
+    print(f"CPU: {cpu_features().describe()}")
     loss = int8_loss(fp32, int8, args.val)
     write_props(int8, replace(OnnxDetector(int8).metadata, int8_loss=loss).to_props())
     named = ", ".join(f"{v:.3f} {n}" for n, v in zip(LOSS_NAMES, loss, strict=False))
     print(f"{int8}: int8 loses {named} to fp32 (metadata)")
-    if args.int8_only:
+    if args.weights is None:
         return
     ckpt = read_checkpoint(args.weights)
     slim = {k: v for k, v in ckpt.items() if k != "train_state"}
