@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -225,12 +226,23 @@ def _send_sigterm() -> None:
     os.kill(os.getpid(), signal.SIGTERM)
 
 
-@pytest.mark.parametrize("stop", [_raise_interrupt, _send_sigterm], ids=["ctrl-c", "sigterm"])
+@pytest.mark.parametrize(
+    ("stop", "streams", "kept"),
+    [(_raise_interrupt, "1", 1), (_send_sigterm, "1", 1), (_send_sigterm, "2", 3)],
+    ids=["ctrl-c", "sigterm", "sigterm-two-frames-at-once"],
+)
 def test_an_interrupted_run_exits_130_and_keeps_its_outputs(
-    tmp_path: Path, model: Path, monkeypatch: pytest.MonkeyPatch, stop: Callable[[], None]
+    tmp_path: Path,
+    model: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    stop: Callable[[], None],
+    streams: str,
+    kept: int,
 ) -> None:
     """Ctrl-C, and a `kill` (a container stopping, a scheduler's limit) as Ctrl-C: the finished
-    frames stay in the CSV and the tracking outputs are written."""
+    frames stay in the CSV and the tracking outputs are written. With two frames in the model,
+    the signal lands while the loop waits for frame 1 (sent late, from frame 1's thread), and
+    frames 1 and 2, in the model then, finish and are kept too."""
     from monodist.detector import OnnxDetector
 
     real_run = OnnxDetector.detect_tensor  # the model's run in the detect loop
@@ -239,20 +251,25 @@ def test_an_interrupted_run_exits_130_and_keeps_its_outputs(
     def stop_at_second(self, tensor, box):
         calls["n"] += 1
         if calls["n"] == 2:
+            if streams != "1":
+                time.sleep(0.3)  # the loop has handed on frame 0 and waits for this one
             stop()
         return real_run(self, tensor, box)
 
     monkeypatch.setattr(OnnxDetector, "detect_tensor", stop_at_second)
     folder = tmp_path / "seq"
     folder.mkdir()
-    for i in range(3):
+    for i in range(5):
         shutil.copy(KITTI_PNG, folder / f"{i:06d}.png")
     out = tmp_path / "run"
     before = signal.getsignal(signal.SIGTERM)
-    result = detect(folder, "-m", model, "--calib", KITTI_CALIB, "--out", out, "--quiet")
+    result = detect(
+        folder, "-m", model, "--calib", KITTI_CALIB, "--out", out, "--quiet", "--streams", streams
+    )
     assert result.exit_code == 130
-    assert result.stdout.startswith("interrupted: 1 frame, 2 boxes")
-    assert {r["frame"] for r in read_rows(out / "detections.csv")} == {"0"}
+    frames = f"{kept} frame{'s' * (kept > 1)}, {2 * kept} boxes"
+    assert result.stdout.startswith(f"interrupted: {frames}"), result.stdout
+    assert {r["frame"] for r in read_rows(out / "detections.csv")} == {str(i) for i in range(kept)}
     assert (out / "events.csv").is_file()
     assert signal.getsignal(signal.SIGTERM) is before  # the handler is the command's only
 

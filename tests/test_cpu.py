@@ -140,3 +140,15 @@ def test_precision_with_an_explicit_model_is_refused(tmp_path: Path) -> None:
     )  # fmt: skip
     assert result.exit_code == 2
     assert "--precision picks a shipped model" in result.output
+
+
+def test_two_frames_at_once_on_half_the_cores_unless_threads_are_given() -> None:
+    from monodist.cpu import model_streams
+
+    assert model_streams(None, None, "cpu", cores=2) == (2, 1)
+    assert model_streams(None, None, "cpu", cores=8) == (2, 4)
+    assert model_streams(None, None, "cpu", cores=1) == (1, None)
+    assert model_streams(None, 2, "cpu", cores=2) == (1, 2)  # --threads: one frame, as asked
+    assert model_streams(None, None, "openvino", cores=2) == (1, None)
+    assert model_streams(3, None, "cpu", cores=6) == (3, 2)  # --streams shares the cores
+    assert model_streams(2, 3, "cpu", cores=2) == (2, 3)

@@ -391,15 +391,44 @@ def test_three_threads_write_what_one_thread_writes(tmp_path: Path, fake_model: 
     assert not any(t.name == "monodist-finish" for t in threading.enumerate())
 
 
+def test_two_frames_in_the_model_write_what_one_writes(tmp_path: Path, fake_model: Path) -> None:
+    """streams=2: two threads run the model on consecutive frames; the results still reach
+    distance, tracking and the sinks in frame order, so the CSV is byte for byte the same."""
+    from monodist.track.stage import TrackingOptions
+
+    video = write_video(tmp_path / "drive.mp4", 12)
+    calib = CalibrationSource.from_options(KITTI_CALIB)
+    texts, model_threads = [], []
+    for streams in (1, 2):
+        detector = ThreadRecording(fake_model)
+        sink = CsvSink(tmp_path / f"streams_{streams}.csv")
+        summary = run(
+            [video], detector, calib, get_method("fused"), [sink], progress=False,
+            tracking=TrackingOptions(), streams=streams,
+        )  # fmt: skip
+        assert (summary.frames, summary.boxes) == (12, 24)
+        texts.append(sink.path.read_text())
+        model_threads.append(detector.threads["model"])
+    assert texts[0] == texts[1]
+    assert model_threads[0] == {"MainThread"}
+    assert len(model_threads[1]) == 2 and all(
+        name.startswith("monodist-model") for name in model_threads[1]
+    )
+    assert not any(t.name.startswith("monodist-") for t in threading.enumerate())
+
+
+@pytest.mark.parametrize("streams", [1, 2])
 def test_ctrl_c_with_frames_in_the_finisher_keeps_them(
-    tmp_path: Path, fake_model: Path, kitti_calib: CalibrationSource
+    tmp_path: Path, fake_model: Path, kitti_calib: CalibrationSource, streams: int
 ) -> None:
     """Frames the model finished before a Ctrl-C reach the sinks, though the finisher had not
     written them yet; its thread ends with the run."""
     detector = ThreadRecording(fake_model, interrupt_at=4)
     video = write_video(tmp_path / "long.mp4", 10)
     out = tmp_path / "run"
-    summary = run([video], detector, kitti_calib, get_method("pinhole"), sinks(out))
+    summary = run(
+        [video], detector, kitti_calib, get_method("pinhole"), sinks(out), streams=streams
+    )
     assert summary.interrupted and summary.frames == 3
     assert sorted({r["frame"] for r in read_rows(out / "detections.csv")}) == ["0", "1", "2"]
     assert len(list((out / "frames" / "long").iterdir())) == 3

@@ -17,6 +17,7 @@ The flags are read once per process from /proc/cpuinfo (Linux); elsewhere they a
 from __future__ import annotations
 
 import functools
+import os
 import platform
 from dataclasses import dataclass
 from pathlib import Path
@@ -115,3 +116,35 @@ def choose_precision(
     if tracks and tracks[0] > INT8_TOLERANCE[2]:
         return PrecisionChoice("fp32", f"VNNI, but int8 loses {tracks[0]:.3f} Car IDF1")
     return PrecisionChoice("int8", "VNNI")
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity where the OS says, else the count)."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+def model_streams(
+    streams: int | None, threads: int | None, device: str, cores: int | None = None
+) -> tuple[int, int | None]:
+    """(frames in the model at once, onnxruntime intra-op threads per frame) of `detect` on
+    files and videos, from its `--streams` and `--threads` (None: not given).
+
+    By default two frames at once, each on half the cores: on 2 cores of an AMD EPYC Zen 4, two
+    1-thread runs kept both cores busier than one run's two threads, which wait on each other
+    between the small layers of this model: `detect --no-frames` ran 1.11-1.42x the frames
+    per second on a 640x360 and a 1280x720 clip and a KITTI PNG sequence, fp32 and int8 alike
+    (docs/performance.md). Only 2 cores were measured; above that the same split is assumed.
+    One frame at once where `--threads` is given (the user's choice of threads per run), on
+    one core, and on OpenVINO or CUDA, which schedule their own work. Given streams share the
+    cores unless `--threads` says otherwise.
+    """
+    cores = usable_cores() if cores is None else cores
+    if streams is None:
+        if threads is not None or device != "cpu" or cores < 2:
+            return 1, threads
+        streams = 2
+    if threads is None and device == "cpu" and streams > 1:
+        threads = max(1, cores // streams)
+    return streams, threads

@@ -40,7 +40,9 @@ import contextlib
 import dataclasses
 import logging
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -200,6 +202,7 @@ class _Stages:
     progress: bool
     tracking: TrackingOptions | None = None  # None: no tracking
     overlap: bool = True  # distance, tracking and sinks in a thread beside the detector
+    streams: int = 1  # frames in the model at once (`run`'s `streams`)
 
 
 def run(
@@ -218,6 +221,7 @@ def run(
     tracking: TrackingOptions | None = None,
     live: LiveOptions | None = None,
     overlap: bool = True,
+    streams: int = 1,
 ) -> RunSummary:
     """Detect and measure every frame of every source, feeding the results to `sinks`.
 
@@ -228,14 +232,22 @@ def run(
     streams are read (realtime, reconnects; `monodist.io.live.LiveOptions`). overlap: run
     distance, tracking, drawing and the sinks of a frame in a thread of their own while the
     model runs on the next one (their Python work holds the GIL; the model and the decoder do
-    not); False runs them in the loop's thread after each frame, for comparison. Raises
+    not); False runs them in the loop's thread after each frame, for comparison. streams: the
+    frames of a file or video source in the detector at once, each run in a thread of its own
+    (the detector must allow concurrent calls, as an onnxruntime session does; with one
+    intra-op thread per run, two frames at once keep two cores busier than one frame's two
+    threads: `monodist.cpu.model_streams`); results stay in frame order. Raises
     MonodistError only when the calibration fails on the run's first frame (before any output);
     every other input problem is recorded per source in the returned summary (see the module
     docstring).
     """
+    if streams < 1:
+        raise MonodistError(f"streams must be at least 1, got {streams}")
     draw = any(sink.needs_annotated for sink in sinks)
     annotator = (annotator or BoxAnnotator()) if draw else None
-    stages = _Stages(detector, calibration, distance, sinks, annotator, progress, tracking, overlap)
+    stages = _Stages(
+        detector, calibration, distance, sinks, annotator, progress, tracking, overlap, streams
+    )
     summary = RunSummary()
     used_stems: set[str] = set()
     start = time.perf_counter()
@@ -319,11 +331,13 @@ def _run_source(
     # `run`'s `overlap`). Each hand-over is a bounded queue, so memory stays flat.
     prepared = _prepared(source, stages, first_of_run=summary.frames == 0)
     frames = Prefetch(prepared) if source.kind in PREFETCHED else contextlib.nullcontext(prepared)
+    # several frames in the model at once (`run`'s `streams`) for files and videos; a live
+    # source keeps one, so that each frame's result comes as soon as it can
+    streams = stages.streams if source.kind in PREFETCHED else 1
     finisher = BackgroundWriter("monodist-finish", depth=2) if stages.overlap else None
     try:
         with frames as ahead:
-            for frame in ahead:
-                detections = _detect(frame, stages)
+            for frame, detections in _detected(ahead, stages, streams):
                 if finisher is None:
                     finish(frame, detections)
                 else:
@@ -413,6 +427,36 @@ def _detect(prepared: _Prepared, stages: _Stages) -> Detections:
             xyxy=detections.xyxy * np.array([sx, sy, sx, sy], np.float32)
         )
     return detections
+
+
+def _detected(
+    frames: Iterable[_Prepared], stages: _Stages, streams: int
+) -> Iterator[tuple[_Prepared, Detections]]:
+    """Each frame with its detections, in order, with `streams` frames in the model at once.
+
+    A Ctrl-C lets the frames in the model finish (one run's time) and hands them on, so that
+    every frame the model ran on still reaches the sinks, as with one stream.
+    """
+    if streams == 1:
+        yield from ((frame, _detect(frame, stages)) for frame in frames)
+        return
+    with ThreadPoolExecutor(streams, thread_name_prefix="monodist-model") as pool:
+        pending: deque[tuple[_Prepared, Future[Detections]]] = deque()
+        interrupted = False
+        try:
+            for frame in frames:
+                pending.append((frame, pool.submit(_detect, frame, stages)))
+                if len(pending) == streams:
+                    yield pending[0][0], pending[0][1].result()
+                    pending.popleft()
+        except KeyboardInterrupt:
+            wait([future for _, future in pending])
+            interrupted = True
+        while pending:
+            yield pending[0][0], pending[0][1].result()
+            pending.popleft()
+    if interrupted:
+        raise KeyboardInterrupt
 
 
 def _finish(

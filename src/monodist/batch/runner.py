@@ -15,7 +15,6 @@ as \\xNN).
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +23,7 @@ from monodist.batch.discover import BatchInput, Discovery, discover
 from monodist.batch.engines import run_local, run_ray
 from monodist.batch.manifest import COMPLETE, ManifestWriter, read_manifest, write_summary
 from monodist.batch.task import DetectOptions, InputResult, InputTask
-from monodist.cpu import cpu_features
+from monodist.cpu import cpu_features, usable_cores
 from monodist.errors import MonodistError
 from monodist.io.events import EVENTS_CSV, write_index
 from monodist.names import printable
@@ -87,7 +86,7 @@ class BatchSummary:
 
 
 def default_workers() -> int:
-    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    return usable_cores()
 
 
 def _task(item: BatchInput, out: Path) -> InputTask:

@@ -51,6 +51,7 @@ from monodist.cli.options import (
     ReconnectOpt,
     SaveLabelsOpt,
     SaveTracksOpt,
+    StreamsOpt,
     ThreadsOpt,
     TrackFormat,
     TrackOpt,
@@ -144,6 +145,7 @@ def detect(
     classes: ClassesOpt = None,
     device: DeviceOpt = Device.cpu,
     threads: ThreadsOpt = None,
+    streams: StreamsOpt = None,
     # Distance
     distance: DistanceOpt = DistanceName("fused"),  # type: ignore[assignment]
     camera_height: CameraHeightOpt = None,
@@ -191,6 +193,7 @@ def detect(
             quiet_opencv()
         from monodist import pipeline
         from monodist.camera import CalibrationSource
+        from monodist.cpu import model_streams
         from monodist.detector import OnnxDetector, read_names_file
         from monodist.distance import get_method
         from monodist.io.live import LiveOptions
@@ -217,6 +220,7 @@ def detect(
         if event_sink is not None:
             sinks.append(event_sink)
         device_name = resolve_device(device)
+        streams, threads = model_streams(streams, threads, device_name)
         model_file, chosen = model_path(model, precision, device_name)
         detector = OnnxDetector(
             model_file,
@@ -242,15 +246,24 @@ def detect(
             max_pixels=max_pixels(max_megapixels),
             tracking=tracking,
             live=LiveOptions(realtime=realtime, reconnects=reconnect),
+            streams=streams,
         )
         if summary.frames == 0 and summary.failed and not summary.interrupted:
             raise typer.Exit(summary.exit_code)  # each failure has been printed already
         if not quiet or summary.interrupted:
             typer.echo(
                 f"{summary.line()}{_events_note(event_sink)}; model {model_file.name}, {chosen}, "
-                f"{detector.backend}"
+                f"{detector.backend}{_streams_note(streams, threads)}"
             )
         raise typer.Exit(summary.exit_code)
+
+
+def _streams_note(streams: int, threads: int | None) -> str:
+    """How the model ran, where it ran more than one frame at once."""
+    if streams == 1:
+        return ""
+    per_run = "" if threads is None else f" of {threads} thread{'s' * (threads > 1)}"
+    return f", {streams} frames at once{per_run}"
 
 
 def _event_sink(flag: bool | None, tracking: TrackingOptions | None, out: Path) -> EventSink | None:
