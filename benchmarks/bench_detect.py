@@ -22,11 +22,12 @@ boxes at conf 0.25, so --conf 0.01 shows the cost of NMS with many candidates.
 
 With --clip, systems side by side on a video instead, each in its own process, in alternating
 rounds: monodist (the shipped fp32 and int8 models, or --model / --int8-model, on the CPU
-provider, fp32 also on the OpenVINO plugin when it is installed; fused distance, tracking on,
-no frames written) beside Ultralytics (`--ultralytics PYTHON`: an environment with
-`ultralytics` installed, running `--ultralytics-model`, e.g. a dynamic yolov8n ONNX) and the
-official YOLOv7 `detect.py` (`--yolov7 REPO --yolov7-python PYTHON --yolov7-weights PT`,
-`--nosave`) where they are given.
+provider, each as `detect` runs it by default (two frames in the model at once,
+`monodist.cpu.model_streams`) and one frame at once, fp32 also on the OpenVINO plugin when it
+is installed; fused distance, tracking on, no frames written) beside Ultralytics
+(`--ultralytics PYTHON`: an environment with `ultralytics` installed, running
+`--ultralytics-model`, e.g. a dynamic yolov8n ONNX) and the official YOLOv7 `detect.py`
+(`--yolov7 REPO --yolov7-python PYTHON --yolov7-weights PT`, `--nosave`) where they are given.
 Per run: start-up (process start to first frame), steady-state frames/s (after the first 10
 frames) and whole-process frames/s; the table has their medians and, per system, the median
 over rounds of its steady frames/s over monodist fp32's in the same round.
@@ -215,6 +216,7 @@ MONODIST_DRIVER = """
 import sys
 from pathlib import Path
 from monodist.camera import CalibrationSource
+from monodist.cpu import model_streams
 from monodist.detector import OnnxDetector
 from monodist.distance import get_method
 from monodist.io.sinks import Sink
@@ -225,10 +227,12 @@ class Tick(Sink):
     def write(self, result):
         print("FRAME", flush=True)
 
-clip, calib, model, device, conf = sys.argv[1:6]
-detector = OnnxDetector(Path(model), conf=float(conf), device=device)
+clip, calib, model, device, conf, streams = sys.argv[1:7]
+# as `detect` runs it: its default frames at once and threads per frame, or one frame
+streams, threads = model_streams(None if streams == "auto" else int(streams), None, device)
+detector = OnnxDetector(Path(model), conf=float(conf), device=device, threads=threads)
 run([clip], detector, CalibrationSource.from_options(Path(calib)), get_method("fused"), [Tick()],
-    progress=False, tracking=TrackingOptions())
+    progress=False, tracking=TrackingOptions(), streams=streams)
 """
 ULTRALYTICS_DRIVER = """
 import sys
@@ -249,18 +253,20 @@ def systems(args: argparse.Namespace) -> dict[str, tuple[list[str], Path | None,
 
     tick = re.compile(r"^FRAME$")
     clip, calib, conf = str(args.clip.resolve()), str(args.calib.resolve()), str(args.clip_conf)
-    runs = {
-        "monodist fp32": ("fp32", "cpu"),
-        "monodist int8": ("int8", "cpu"),
+    runs = {  # (precision, device, frames in the model at once: detect's default or one)
+        "monodist fp32": ("fp32", "cpu", "auto"),
+        "monodist int8": ("int8", "cpu", "auto"),
+        "monodist fp32, one frame at once": ("fp32", "cpu", "1"),
+        "monodist int8, one frame at once": ("int8", "cpu", "1"),
     }
     if _openvino_loads():
-        runs["monodist fp32, OpenVINO plugin"] = ("fp32", "openvino")
+        runs["monodist fp32, OpenVINO plugin"] = ("fp32", "openvino", "auto")
     given = {"fp32": args.model, "int8": args.int8_model}
     out = {}
-    for name, (precision, device) in runs.items():
+    for name, (precision, device, streams) in runs.items():
         model = str(given[precision] or default_model_path(precision))
-        out[name] = ([sys.executable, "-c", MONODIST_DRIVER, clip, calib, model, device, conf],
-                     None, tick)  # fmt: skip
+        command = [sys.executable, "-c", MONODIST_DRIVER, clip, calib, model, device, conf, streams]
+        out[name] = (command, None, tick)
     if args.ultralytics:
         model, python = str(args.ultralytics_model.resolve()), os.path.abspath(args.ultralytics)
         command = [python, "-c", ULTRALYTICS_DRIVER, clip, model, conf, "640"]

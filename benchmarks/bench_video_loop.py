@@ -6,7 +6,12 @@ Alternating rounds over the first N frames of a video, frames per second of:
   path      `monodist.pipeline.run` with no sinks and tracking off: decode (reader thread),
             undistortion straight to the network's size, letterbox, model, NMS, distance
   whole     the same with the whole frame undistorted first (what a drawing sink needs)
-  path+csv  path with tracking on and the CSV sink (what `detect --no-frames` does)
+  path+csv  path with tracking on and the CSV sink (what `detect --no-frames` does, one frame
+            in the model at once)
+  detect    path+csv as `detect --no-frames` runs by default: the model `--precision auto`
+            picks on this CPU (int8 with VNNI), two frames in the model at once
+            (`monodist.cpu.model_streams`); its ratio is to the bare loop of --model (fp32 by
+            default), the issue's measure
   path+csv before  the same with the letterbox, distance, tracking and the CSV in the loop's
             thread (the loop before the reader letterboxed and the finisher thread took over)
   +frames   path+csv with annotated JPEG frames written by their background thread (what
@@ -38,7 +43,8 @@ from pathlib import Path
 import numpy as np
 
 from monodist.camera import CalibrationSource
-from monodist.cpu import cpu_features
+from monodist.cli.common import model_path
+from monodist.cpu import cpu_features, model_streams
 from monodist.detections import Detections
 from monodist.detector import OnnxDetector, default_model_path
 from monodist.distance import get_method
@@ -105,7 +111,11 @@ def main() -> None:
     detector.infer(tensor)  # warm-up
 
     def path(
-        det: object, csv: bool, extra: type[Sink] | None = None, overlap: bool = True
+        det: object,
+        csv: bool,
+        extra: type[Sink] | None = None,
+        overlap: bool = True,
+        streams: int = 1,
     ) -> float:
         with tempfile.TemporaryDirectory() as tmp:
             sinks: list[Sink] = [CsvSink(Path(tmp) / "detections.csv")] if csv else []
@@ -114,11 +124,16 @@ def main() -> None:
             start = time.perf_counter()
             summary = run(
                 [source], det, calibration, distance, sinks, progress=False,
-                tracking=TrackingOptions() if csv else None, overlap=overlap,
+                tracking=TrackingOptions() if csv else None, overlap=overlap, streams=streams,
             )  # fmt: skip
             return summary.frames / (time.perf_counter() - start)
 
+    streams, threads = model_streams(None, None, "cpu")
+    auto_model, chosen = model_path(None)
+    default = OnnxDetector(auto_model, threads=threads)
+    print(f"detect variant: {auto_model.name} ({chosen}), {streams} frames at once")
     variants = {
+        "detect": lambda: path(default, csv=True, streams=streams),
         "path": lambda: path(detector, csv=False),
         "whole": lambda: path(WholeFrame(detector), csv=False),
         "path+csv": lambda: path(detector, csv=True),
