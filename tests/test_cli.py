@@ -65,6 +65,27 @@ def test_detect_kitti_frame(tmp_path: Path, model: Path) -> None:
     assert "1 frame, 2 boxes" in result.stdout
 
 
+def test_folders_run_two_frames_at_once_and_single_images_one(tmp_path: Path, model: Path) -> None:
+    """A folder's frames overlap in the model (on 2+ cores); a single image has nothing to
+    overlap and keeps every core for its one run; the summary line says which ran."""
+    from monodist.cpu import usable_cores
+
+    folder = tmp_path / "seq"
+    folder.mkdir()
+    for i in range(3):
+        shutil.copy(KITTI_PNG, folder / f"{i:06d}.png")
+    common = ("--model", model, "--calib", KITTI_CALIB, "--no-frames")
+    one = detect(KITTI_PNG, *common, "--out", tmp_path / "one")
+    many = detect(folder, *common, "--out", tmp_path / "many")
+    assert one.exit_code == 0 and many.exit_code == 0, one.output + many.output
+    assert "frames at once" not in one.stdout
+    assert ("2 frames at once of" in many.stdout) == (usable_cores() >= 2), many.stdout
+    forced = detect(folder, *common, "--out", tmp_path / "forced", "--streams", "1")
+    assert "frames at once" not in forced.stdout
+    rows = [read_rows(tmp_path / run / "detections.csv") for run in ("many", "forced")]
+    assert rows[0] == rows[1] and len(rows[0]) == 6
+
+
 def test_detect_tta_boxes_are_mirror_symmetric(tmp_path: Path, model: Path) -> None:
     # the fake model sees no pixels, so its boxes on the mirrored frame land at mirror positions
     out = tmp_path / "run"

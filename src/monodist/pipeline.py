@@ -331,7 +331,7 @@ def _run_source(
     # `run`'s `overlap`). Each hand-over is a bounded queue, so memory stays flat.
     prepared = _prepared(source, stages, first_of_run=summary.frames == 0)
     frames = Prefetch(prepared) if source.kind in PREFETCHED else contextlib.nullcontext(prepared)
-    # several frames in the model at once (`run`'s `streams`) for files and videos; a live
+    # several frames in the model at once (`run`'s `streams`) for folders and videos; a live
     # source keeps one, so that each frame's result comes as soon as it can
     streams = stages.streams if source.kind in PREFETCHED else 1
     finisher = BackgroundWriter("monodist-finish", depth=2) if stages.overlap else None

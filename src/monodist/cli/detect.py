@@ -220,6 +220,8 @@ def detect(
         if event_sink is not None:
             sinks.append(event_sink)
         device_name = resolve_device(device)
+        if streams is None and not _many_frames(sources):
+            streams = 1  # nothing to overlap: the model's one run gets every core
         streams, threads = model_streams(streams, threads, device_name)
         model_file, chosen = model_path(model, precision, device_name)
         detector = OnnxDetector(
@@ -256,6 +258,20 @@ def detect(
                 f"{detector.backend}{_streams_note(streams, threads)}"
             )
         raise typer.Exit(summary.exit_code)
+
+
+def _many_frames(sources: list[str]) -> bool:
+    """Whether every source is a folder, glob or video file, whose frames two model runs can
+    overlap: a single image has one frame, and a live source wants each result as soon as it
+    can have it (`monodist.cpu.model_streams`)."""
+    from monodist.io.live import is_live
+    from monodist.io.sources import IMAGE_SUFFIXES
+
+    def single(spec: str) -> bool:
+        path = Path(spec)
+        return path.suffix.lower() in IMAGE_SUFFIXES and path.is_file()
+
+    return not any(is_live(spec) or single(spec) for spec in sources)
 
 
 def _streams_note(streams: int, threads: int | None) -> str:

@@ -253,9 +253,9 @@ StreamsOpt = Annotated[
     typer.Option(
         min=1,
         max=64,
-        help="Frames of a file or video in the model at once, each on --threads threads. "
+        help="Frames of a folder or video in the model at once, each on --threads threads. "
         "Default: 2 on the CPU provider with 2 or more cores, each on half of them; 1 with "
-        "--threads, OpenVINO or CUDA. Live sources run one.",
+        "--threads, OpenVINO, CUDA, a single image or a live source.",
         show_default=False,
         rich_help_panel=MODEL,
     ),
