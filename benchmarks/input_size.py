@@ -3,7 +3,8 @@
 One model at several `--imgsz` on labelled KITTI frames (the by-drive validation frames): vehicle
 AP50 / AP70 by the code of `monodist eval`; the share of labelled vehicles matched at IoU 0.5 /
 0.7 (`monodist eval`'s one-to-one matching) in four height bands (score >= 0.25, from the
-boxes of the AP: NMS at IoU 0.6, where `detect` uses 0.45); the boxes that overlap no label
+boxes of the AP: NMS at IoU 0.6, where `detect` uses 0.45), and how many are found at IoU 0.5
+per KITTI occlusion level (fully visible, partly, largely occluded); the boxes that overlap no label
 (IoU < 0.3) and lie not half inside a DontCare region (the AP's rule), nearly all false; and
 the detector's time per frame (letterbox, model and NMS). `--two-pass N` adds a row that runs
 the smallest `--imgsz` and input N and keeps N's boxes under `--small` px only (class-aware NMS
@@ -43,26 +44,36 @@ HEIGHTS = (0.0, 25.0, 40.0, 80.0, np.inf)  # px; KITTI's moderate and easy minim
 SCORE = 0.25  # what detect keeps by default
 
 
+OCCLUSION = ("fully visible", "partly occluded", "largely occluded")  # KITTI's occluded 0, 1, 2
+
+
 def found_by_height(
     runs: list[Detections], frames: list[kitti.LabelledFrame]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """(labelled vehicles per band, found at IoU 0.5, found at IoU 0.7, boxes near no label)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, np.ndarray, np.ndarray]:
+    """(labelled vehicles per band, found at IoU 0.5, found at IoU 0.7, boxes near no label,
+    labelled vehicles per KITTI occlusion level 0-2, found at IoU 0.5)."""
     bands = len(HEIGHTS) - 1
     total, loose, tight, stray = np.zeros(bands), np.zeros(bands), np.zeros(bands), 0
+    occ_total, occ_found = np.zeros(len(OCCLUSION)), np.zeros(len(OCCLUSION))
     vehicle_ids = model_class_groups(runs[0].names, ("vehicle",))["vehicle"] if runs else []
     for dets, frame in zip(runs, frames, strict=True):
         mine = dets[(dets.score >= SCORE) & np.isin(dets.class_id, vehicle_ids)]
-        truth = np.array([o.bbox for o in frame.objects if o.type in kitti.VEHICLES]).reshape(-1, 4)
+        vehicles = [o for o in frame.objects if o.type in kitti.VEHICLES]
+        truth = np.array([o.bbox for o in vehicles]).reshape(-1, 4)
         labels = np.array([o.bbox for o in frame.objects]).reshape(-1, 4)  # DontCare too
         regions = ground_truth(frame.objects, "vehicle").ignore_regions  # DontCare, as the AP
         band = np.searchsorted(HEIGHTS, truth[:, 3] - truth[:, 1], side="right") - 1
         np.add.at(total, band, 1)
-        np.add.at(loose, band, match_detections(mine, truth, 0.5) >= 0)
+        matched = match_detections(mine, truth, 0.5) >= 0
+        np.add.at(loose, band, matched)
+        occlusion = np.clip([o.occluded for o in vehicles], 0, 2).astype(int)  # 3: unknown
+        np.add.at(occ_total, occlusion, 1)
+        np.add.at(occ_found, occlusion, matched)
         np.add.at(tight, band, match_detections(mine, truth, 0.7) >= 0)
         near = box_iou(mine.xyxy, labels).max(1) >= 0.3 if len(labels) else np.zeros(len(mine))
         inside = (inside_fraction(mine.xyxy, regions) >= REGION_OVERLAP).any(1)
         stray += int((~near & ~inside).sum())
-    return total, loose, tight, stray
+    return total, loose, tight, stray, occ_total, occ_found
 
 
 def two_pass(plain: Detections, large: Detections, small: float) -> Detections:
@@ -113,17 +124,19 @@ def main() -> None:
 
     print(f"{args.data}: {len(frames)} frames, model {model}")
     bands = [f"{lo:g}-{hi:g} px" for lo, hi in itertools.pairwise(HEIGHTS)]
-    header = ["--imgsz", "input", "vehicle AP50 / AP70", *bands, "boxes near no label", "ms"]
+    header = ["--imgsz", "input", "vehicle AP50 / AP70", *bands, "boxes near no label",
+              *(f"{o} (IoU 0.5)" for o in OCCLUSION), "ms"]  # fmt: skip
     print("| " + " | ".join(header) + " |")
     print("|---|---|" + "---:|" * (len(header) - 2))
     for name, dets in runs.items():
         ap = detection_ap(dets, [f.objects for f in frames], ("vehicle",))["vehicle"]
-        total, loose, tight, stray = found_by_height(dets, frames)
+        total, loose, tight, stray, occ_total, occ_found = found_by_height(dets, frames)
         found = [
             f"{a / n:.2f} / {b / n:.2f} ({n:.0f})" if n else "-"
             for a, b, n in zip(loose, tight, total, strict=True)
         ]
         row = [name, shapes[name], f"{ap['ap50']:.3f} / {ap['ap70']:.3f}", *found, str(stray)]
+        row += [f"{f:.0f} of {n:.0f}" for f, n in zip(occ_found, occ_total, strict=True)]
         print("| " + " | ".join([*row, f"{ms[name]:.0f}"]) + " |")
 
 

@@ -9,6 +9,7 @@ with `--resume`.
 
 Usage: python benchmarks/train_default.py --data /work/cache/detector --out /work/runs/default
            [--init models/default.pt] [--epochs 10] [--lr0 0.01] [--no-mosaic] [--zoom P]
+           [--occlude P]
            [--seed N] [--resume]
 """
 
@@ -46,6 +47,10 @@ def main() -> None:
         help="probability of a near-vehicle close-up instead of a mosaic (augment.zoom_placement)",
     )  # fmt: skip
     parser.add_argument(
+        "--occlude", type=float, default=0.0,
+        help="probability of a vehicle crop pasted in front of a vehicle (augment.occluding_box)",
+    )  # fmt: skip
+    parser.add_argument(
         "--freeze", action="append", default=[], choices=FREEZABLE,
         help="keep this part of the --init model as it is (repeatable)",
     )  # fmt: skip
@@ -64,6 +69,7 @@ def main() -> None:
         resume=args.resume,
         mosaic=not args.no_mosaic,
         zoom=args.zoom,
+        occlude=args.occlude,
         seed=args.seed,
         workers=1,
         lr0=args.lr0,

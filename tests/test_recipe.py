@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from monodist.errors import MonodistError
-from monodist.train.augment import AugmentConfig, copy_paste, kitti_strip, zoom_placement
+from monodist.train.augment import (
+    AugmentConfig,
+    copy_paste,
+    covered_share,
+    kitti_strip,
+    occluding_box,
+    zoom_placement,
+)
 from monodist.train.data import BucketBatchSampler, KittiDataset
 from monodist.train.holdout import VAL_DRIVES, from_validation_drive, split_by_drive
 from monodist.train.pseudolabel import DONTCARE, FrameLabels, clip_stride, temporal_consistency
@@ -93,6 +100,52 @@ def test_dataset_pastes_targets_on_wide_frames(tmp_path: Path) -> None:
     assert added > 0
 
 
+def test_occluding_box_stands_in_front_and_hides_part_of_the_vehicle() -> None:
+    car = np.array([300, 100, 360, 140], np.float32)  # 60 x 40 px
+    for seed in range(50):
+        box = occluding_box(np.random.default_rng(seed), car, (90, 60), (736, 224), (0.25, 0.6))
+        assert box is not None
+        assert car[3] + 0.02 * 40 - 1e-3 <= box[3] <= car[3] + 0.15 * 40 + 1e-3  # lower: nearer
+        assert 40 - 1e-3 <= box[3] - box[1] <= 1.3 * 40 + 1e-3  # and larger
+        assert abs((box[2] - box[0]) / (box[3] - box[1]) - 1.5) < 1e-3  # the crop's aspect
+        hidden = min(box[2], car[2]) - max(box[0], car[0])  # of the car's width, from one side
+        assert 0.25 * 60 - 1e-3 <= hidden <= 0.6 * 60 + 1e-3
+        assert box[0] <= car[0] or box[2] >= car[2]
+    edge = np.array([0, 100, 40, 140], np.float32)  # hidden from the left would leave the canvas
+    boxes = [occluding_box(np.random.default_rng(s), edge, (90, 60), (736, 224)) for s in range(20)]
+    assert any(b is None for b in boxes) and all(b is None or b[0] >= 0 for b in boxes)
+
+
+def test_dataset_occlusion_keeps_the_hidden_vehicle_and_adds_the_nearer_one() -> None:
+    positions = np.array([[0.40, 0.50, 0.48, 0.75]], np.float32)
+    fixed = {"paste_max": 0, "scale": 0.0, "translate": 0.0, "fliplr": 0.0}  # same targets
+    frames = ["000001", "000008"]
+    plain = KittiDataset(FIXTURE, frames, augment=AugmentConfig(**fixed), paste_positions=positions)
+    occluded = KittiDataset(
+        FIXTURE, frames, augment=AugmentConfig(**fixed, occlude=1.0), paste_positions=positions
+    )
+
+    def xyxy(targets) -> np.ndarray:
+        cx, cy, w, h = targets[:, 1:].numpy().T
+        return np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1)
+
+    behind = 0
+    for epoch in range(4):
+        plain.set_epoch(epoch)
+        occluded.set_epoch(epoch)
+        for i in range(2):
+            before, after = plain[i], occluded[i]
+            hidden = len(after.ignore) - len(before.ignore)  # targets now ignore regions
+            if len(after.targets) == len(before.targets):  # nowhere to stand: nothing pasted
+                continue
+            assert len(after.targets) == len(before.targets) - hidden + 1
+            nearer, rest = xyxy(after.targets)[-1], xyxy(after.targets)[:-1]
+            shares = covered_share(nearer, rest)
+            assert (shares <= 0.6 + 1e-3).all()  # the rest shows at least 40 %
+            behind += bool((shares > 0.05).any())  # the vehicle it stands in front of
+    assert behind > 0
+
+
 def test_bucket_sampler_batches_one_shape_and_is_seeded() -> None:
     dataset = KittiDataset(FIXTURE, ["000001", "000008"], imgsz=256)
     dataset.shapes[1] = (160, 256)  # pretend the second frame has another aspect
@@ -161,7 +214,9 @@ def test_temporal_consistency_keeps_dontcare_and_does_not_bridge_it() -> None:
 
 
 @pytest.mark.usefixtures("one_torch_thread")
-def test_train_cli_validates_on_another_folder_with_copy_paste_and_zoom(tmp_path: Path) -> None:
+def test_train_cli_validates_on_another_folder_with_copy_paste_zoom_and_occlusion(
+    tmp_path: Path,
+) -> None:
     from typer.testing import CliRunner
 
     from monodist.cli import app
@@ -171,14 +226,15 @@ def test_train_cli_validates_on_another_folder_with_copy_paste_and_zoom(tmp_path
     positions.write_text("0.40 0.50 0.48 0.75\n0.60 0.50 0.66 0.70\n")
     out = tmp_path / "run"
     args = ["train", "--data", str(FIXTURE), "--val-data", str(FIXTURE), "--paste-positions",
-            str(positions), "--zoom", "0.5", "--epochs", "1", "--batch", "2", "--imgsz", "256",
-            "--workers", "0", "--out", str(out), "-q"]  # fmt: skip
+            str(positions), "--zoom", "0.5", "--occlude", "0.5", "--epochs", "1", "--batch", "2",
+            "--imgsz", "256", "--workers", "0", "--out", str(out), "-q"]  # fmt: skip
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert (out / "val.txt").read_text().split() == ["000001", "000008"]
     checkpoint = load_checkpoint(out / "best.pt")
     assert {"AP50/vehicle", "AP70/vehicle", "mAP50"} <= set(checkpoint["metrics"])
     assert checkpoint["config"]["train"]["zoom"] == 0.5
+    assert checkpoint["config"]["train"]["occlude"] == 0.5
     bad = CliRunner().invoke(app, [*args[:5], "--paste-positions", str(tmp_path / "none.txt")])
     assert bad.exit_code == 2
     bad = CliRunner().invoke(app, [*args[:5], "--zoom", "1.5"])

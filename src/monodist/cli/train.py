@@ -115,6 +115,16 @@ def train(
             help="Share of samples shown as a near-vehicle close-up, not a mosaic. Default: 0.",
         ),
     ] = None,
+    occlude: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            rich_help_panel=INPUT,
+            help="Share of KITTI-shaped samples with a vehicle crop pasted in front of one of "
+            "their vehicles, hiding part of it (needs --paste-positions). Default: 0.",
+        ),
+    ] = None,
     paste_positions: Annotated[
         Path | None,
         typer.Option(
@@ -216,6 +226,7 @@ def train(
             "augment": augment,
             "mosaic": mosaic,
             "zoom": zoom,
+            "occlude": occlude,
             "assign": None if assign is None else assign.value,
             "val_every": val_every,
             "val_data": val_data,

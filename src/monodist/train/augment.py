@@ -33,6 +33,8 @@ class AugmentConfig:
     zoom: float = 0.0  # probability of a near-vehicle zoom (`zoom_placement`) instead of mosaic
     zoom_height: tuple[float, float] = (0.45, 1.0)  # the zoomed vehicle's height / canvas height
     zoom_max: float = 2.0  # ... reached by enlarging the source frame at most this much
+    occlude: float = 0.0  # probability of a vehicle crop pasted in front of a vehicle (`occluding`)
+    occlude_cover: tuple[float, float] = (0.25, 0.6)  # ... hiding this share of its width
 
 
 @dataclass(frozen=True)
@@ -279,6 +281,43 @@ def copy_paste(
             which.append(k)
             break
     return canvas, np.array(pasted, np.float32).reshape(-1, 4), which
+
+
+def occluding_box(
+    rng: np.random.Generator,
+    target: np.ndarray,
+    crop_wh: tuple[int, int],
+    canvas_wh: tuple[int, int],
+    cover: tuple[float, float] = (0.25, 0.6),
+) -> np.ndarray | None:
+    """Where a vehicle crop goes to stand in front of the vehicle `target` (xyxy, canvas pixels),
+    hiding a share in `cover` of its width from one side; None where it leaves the canvas.
+
+    Partly hidden cars in queues are where the default detector trails its teachers most (on
+    the validation drives it found 39 % of the vehicles KITTI marks partly occluded, YOLOX-nano
+    61 %), and copy-paste alone never hides one vehicle behind another. The nearer vehicle
+    stands lower in the frame and looks larger: its bottom edge 2-15 % of the target's height
+    below the target's, its height 1-1.3x the target's, its aspect the crop's.
+    """
+    x1, y1, x2, y2 = target
+    height = (y2 - y1) * rng.uniform(1.0, 1.3)
+    width = height * crop_wh[0] / crop_wh[1]
+    bottom = y2 + (y2 - y1) * rng.uniform(0.02, 0.15)
+    hidden = (x2 - x1) * rng.uniform(*cover)
+    left = x1 + hidden - width if rng.random() < 0.5 else x2 - hidden  # from the left / right
+    box = np.array([left, bottom - height, left + width, bottom], np.float32)
+    if box[0] < 0 or box[1] < 0 or box[2] > canvas_wh[0] or box[3] > canvas_wh[1]:
+        return None
+    return box
+
+
+def covered_share(box: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """The share of each of `others`' (N, 4) areas that `box` covers."""
+    iw = np.minimum(box[2], others[:, 2]) - np.maximum(box[0], others[:, 0])
+    ih = np.minimum(box[3], others[:, 3]) - np.maximum(box[1], others[:, 1])
+    inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
+    areas = (others[:, 2] - others[:, 0]) * (others[:, 3] - others[:, 1])
+    return inter / np.maximum(areas, 1e-6)
 
 
 def _overlap(box: np.ndarray, others: np.ndarray) -> float:

@@ -39,10 +39,12 @@ from monodist.train.augment import (
     canvas_placement,
     clip_boxes,
     copy_paste,
+    covered_share,
     hflip,
     hsv_jitter,
     letterbox_placement,
     mosaic_placements,
+    occluding_box,
     place,
     random_placement,
     zoom_placement,
@@ -275,6 +277,10 @@ class KittiDataset(Dataset[Sample]):
         boxes, class_id = boxes[keep], class_id[keep]
         if aug is not None and self._crops and width / height > WIDE_ASPECT:
             canvas, boxes, class_id = self._paste(rng, canvas, boxes, class_id, ignore)
+            if aug.occlude > 0 and rng.random() < aug.occlude:
+                canvas, boxes, class_id, ignore = self._occlude(
+                    rng, canvas, boxes, class_id, ignore
+                )
         if aug is not None:
             canvas = hsv_jitter(canvas, rng, aug)
             if rng.random() < aug.fliplr:
@@ -342,6 +348,46 @@ class KittiDataset(Dataset[Sample]):
         )
         ids = np.array([crops[i][2] for i in which], np.int64)
         return canvas, np.concatenate([boxes, pasted]), np.concatenate([class_id, ids])
+
+    def _occlude(
+        self,
+        rng: np.random.Generator,
+        canvas: np.ndarray,
+        boxes: np.ndarray,
+        class_id: np.ndarray,
+        ignore: np.ndarray,
+        tries: int = 5,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A vehicle crop pasted in front of one of the targets' vehicles, hiding part of it
+        (`augment.occluding_box`). The hidden vehicle stays a target (at least 40 % of its width
+        shows); any target the crop covers by more than 60 % of its area becomes an ignore
+        region, as KITTI's labels of mostly hidden cars would be uncertain ones."""
+        assert self.augment is not None
+        heights = boxes[:, 3] - boxes[:, 1]
+        vehicles = np.flatnonzero(np.isin(class_id, self._vehicle_ids) & (heights >= 16))
+        if not len(vehicles):
+            return canvas, boxes, class_id, ignore
+        height, width = canvas.shape[:2]
+        for _ in range(tries):
+            target = boxes[vehicles[rng.integers(0, len(vehicles))]]
+            crop = self._crops[rng.integers(0, len(self._crops))]
+            pixels = self.read_crop(crop)
+            box = occluding_box(
+                rng, target, (pixels.shape[1], pixels.shape[0]), (width, height),
+                self.augment.occlude_cover,
+            )  # fmt: skip
+            if box is None:
+                continue
+            x1, y1, x2, y2 = np.round(box).astype(int).tolist()
+            canvas = canvas.copy()
+            canvas[y1:y2, x1:x2] = cv2.resize(pixels, (x2 - x1, y2 - y1))
+            placed = np.array([x1, y1, x2, y2], np.float32)
+            hidden = covered_share(placed, boxes) > 0.6
+            ignore = np.concatenate([ignore, boxes[hidden]])
+            boxes = np.concatenate([boxes[~hidden], placed[None]])
+            class_id = np.concatenate([class_id[~hidden], [crop[2]]])
+            return canvas, boxes, class_id, ignore
+        return canvas, boxes, class_id, ignore
 
     def read_crop(self, crop: tuple[int, np.ndarray, int]) -> np.ndarray:
         """The pixels of a crop-bank entry (frame index, xyxy in original pixels, class), at

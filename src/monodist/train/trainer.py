@@ -96,6 +96,7 @@ class TrainConfig:
     augment: bool = True  # HSV jitter, horizontal flip, random scale and translate
     mosaic: bool = False
     zoom: float = 0.0  # probability of a near-vehicle close-up per sample (augment.zoom_placement)
+    occlude: float = 0.0  # probability of a crop pasted in front of a vehicle (occluding_box)
     assign: str = "ota"  # "ota" (YOLOv7) or "yolov5"
     box: float = 0.05
     obj: float = 0.7
@@ -423,7 +424,9 @@ def make_datasets(
     """Train (augmented) and val datasets on the same input rectangle."""
     augment = None
     if config.augment:
-        augment = AugmentConfig(mosaic=1.0 if config.mosaic else 0.0, zoom=config.zoom)
+        augment = AugmentConfig(
+            mosaic=1.0 if config.mosaic else 0.0, zoom=config.zoom, occlude=config.occlude
+        )
     positions = None
     if config.paste_positions is not None:
         positions = read_paste_positions(config.paste_positions)
