@@ -33,7 +33,7 @@ class AugmentConfig:
     zoom: float = 0.0  # probability of a near-vehicle zoom (`zoom_placement`) instead of mosaic
     zoom_height: tuple[float, float] = (0.45, 1.0)  # the zoomed vehicle's height / canvas height
     zoom_max: float = 2.0  # ... reached by enlarging the source frame at most this much
-    occlude: float = 0.0  # probability of a vehicle crop pasted in front of a vehicle (`occluding`)
+    occlude: float = 0.0  # probability of a crop pasted in front of a vehicle (`occluding_box`)
     occlude_cover: tuple[float, float] = (0.25, 0.6)  # ... hiding this share of its width
 
 
