@@ -249,7 +249,7 @@ def _send_sigterm() -> None:
 
 @pytest.mark.parametrize(
     ("stop", "streams", "kept"),
-    [(_raise_interrupt, "1", 1), (_send_sigterm, "1", 1), (_send_sigterm, "2", 3)],
+    [(_raise_interrupt, "1", {1}), (_send_sigterm, "1", {1}), (_send_sigterm, "2", {2, 3})],
     ids=["ctrl-c", "sigterm", "sigterm-two-frames-at-once"],
 )
 def test_an_interrupted_run_exits_130_and_keeps_its_outputs(
@@ -258,12 +258,13 @@ def test_an_interrupted_run_exits_130_and_keeps_its_outputs(
     monkeypatch: pytest.MonkeyPatch,
     stop: Callable[[], None],
     streams: str,
-    kept: int,
+    kept: set[int],
 ) -> None:
     """Ctrl-C, and a `kill` (a container stopping, a scheduler's limit) as Ctrl-C: the finished
     frames stay in the CSV and the tracking outputs are written. With two frames in the model,
-    the signal lands while the loop waits for frame 1 (sent late, from frame 1's thread), and
-    frames 1 and 2, in the model then, finish and are kept too."""
+    the signal comes late from the second run's thread, while the loop waits on a frame: the
+    frames in the model then finish and are kept too (frames 0-1, or 0-2 where the loop had
+    handed on frame 0 already; the two first runs start in either order)."""
     from monodist.detector import OnnxDetector
 
     real_run = OnnxDetector.detect_tensor  # the model's run in the detect loop
@@ -273,7 +274,7 @@ def test_an_interrupted_run_exits_130_and_keeps_its_outputs(
         calls["n"] += 1
         if calls["n"] == 2:
             if streams != "1":
-                time.sleep(0.3)  # the loop has handed on frame 0 and waits for this one
+                time.sleep(0.3)  # the loop waits on a frame meanwhile
             stop()
         return real_run(self, tensor, box)
 
@@ -288,9 +289,11 @@ def test_an_interrupted_run_exits_130_and_keeps_its_outputs(
         folder, "-m", model, "--calib", KITTI_CALIB, "--out", out, "--quiet", "--streams", streams
     )
     assert result.exit_code == 130
-    frames = f"{kept} frame{'s' * (kept > 1)}, {2 * kept} boxes"
+    written = {int(r["frame"]) for r in read_rows(out / "detections.csv")}
+    n = len(written)
+    assert n in kept and written == set(range(n))  # every frame up to the last, none lost
+    frames = f"{n} frame{'s' * (n > 1)}, {2 * n} boxes"
     assert result.stdout.startswith(f"interrupted: {frames}"), result.stdout
-    assert {r["frame"] for r in read_rows(out / "detections.csv")} == {str(i) for i in range(kept)}
     assert (out / "events.csv").is_file()
     assert signal.getsignal(signal.SIGTERM) is before  # the handler is the command's only
 

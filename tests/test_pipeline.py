@@ -422,16 +422,19 @@ def test_ctrl_c_with_frames_in_the_finisher_keeps_them(
     tmp_path: Path, fake_model: Path, kitti_calib: CalibrationSource, streams: int
 ) -> None:
     """Frames the model finished before a Ctrl-C reach the sinks, though the finisher had not
-    written them yet; its thread ends with the run."""
+    written them yet; its thread ends with the run. The fourth model run is interrupted: that
+    of frame 3 (with two frames at once, rarely frame 2's, the two runs starting in either
+    order), and every frame before it is kept."""
     detector = ThreadRecording(fake_model, interrupt_at=4)
     video = write_video(tmp_path / "long.mp4", 10)
     out = tmp_path / "run"
     summary = run(
         [video], detector, kitti_calib, get_method("pinhole"), sinks(out), streams=streams
     )
-    assert summary.interrupted and summary.frames == 3
-    assert sorted({r["frame"] for r in read_rows(out / "detections.csv")}) == ["0", "1", "2"]
-    assert len(list((out / "frames" / "long").iterdir())) == 3
+    written = {int(r["frame"]) for r in read_rows(out / "detections.csv")}
+    assert summary.interrupted and summary.frames in ({3} if streams == 1 else {2, 3})
+    assert written == set(range(summary.frames))
+    assert len(list((out / "frames" / "long").iterdir())) == summary.frames
     assert not any(t.name.startswith("monodist-") for t in threading.enumerate())
 
 
