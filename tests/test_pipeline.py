@@ -411,9 +411,9 @@ def test_two_frames_in_the_model_write_what_one_writes(tmp_path: Path, fake_mode
         model_threads.append(detector.threads["model"])
     assert texts[0] == texts[1]
     assert model_threads[0] == {"MainThread"}
-    assert len(model_threads[1]) == 2 and all(
-        name.startswith("monodist-model") for name in model_threads[1]
-    )
+    # the model's pool threads (2 at most; 1 when each run ends before the next is handed in)
+    assert 1 <= len(model_threads[1]) <= 2
+    assert all(name.startswith("monodist-model") for name in model_threads[1])
     assert not any(t.name.startswith("monodist-") for t in threading.enumerate())
 
 
