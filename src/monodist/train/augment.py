@@ -297,7 +297,9 @@ def occluding_box(
     the validation drives it found 39 % of the vehicles KITTI marks partly occluded, YOLOX-nano
     61 %), and copy-paste alone never hides one vehicle behind another. The nearer vehicle
     stands lower in the frame and looks larger: its bottom edge 2-15 % of the target's height
-    below the target's, its height 1-1.3x the target's, its aspect the crop's.
+    below the target's, its height 1-1.3x the target's, its aspect the crop's. Tried on the
+    shipped default, it found no more hidden vehicles than the same schedule without it and
+    added false boxes (models/README.md), so `AugmentConfig.occlude` is off by default.
     """
     x1, y1, x2, y2 = target
     height = (y2 - y1) * rng.uniform(1.0, 1.3)
