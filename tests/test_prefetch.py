@@ -111,6 +111,46 @@ def test_a_second_ctrl_c_still_waits_for_the_reader(monkeypatch: pytest.MonkeyPa
     assert len(calls) > 1 and source.thread is not None and not source.thread.is_alive()
 
 
+def test_ctrl_c_while_the_reader_is_told_to_stop_still_stops_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # the signal can land in Event.set(), before the flag is set: the wait sets it again
+    source = Counting(10_000, delay=0.001)
+    with pytest.raises(KeyboardInterrupt), Prefetch(source) as ahead:
+        real_set = ahead._stop.set
+        calls = []
+
+        def interrupted_first(self: threading.Event | None = None) -> None:
+            calls.append(1)
+            if len(calls) == 1:
+                raise KeyboardInterrupt
+            real_set()
+
+        monkeypatch.setattr(ahead._stop, "set", interrupted_first)
+        next(iter(ahead))
+    assert len(calls) > 1 and source.thread is not None and not source.thread.is_alive()
+    assert source.read < 100
+
+
+def test_ctrl_c_at_any_point_of_the_wait_is_raised_after_the_thread_ends() -> None:
+    from monodist.io import threads
+
+    done = threading.Event()
+    worker = threading.Thread(target=done.wait, daemon=True)
+    worker.start()
+    polls = []
+
+    def between() -> None:  # Ctrl-C in the poll itself, then let the thread end
+        polls.append(1)
+        if len(polls) == 1:
+            raise KeyboardInterrupt
+        done.set()
+
+    with pytest.raises(KeyboardInterrupt):
+        threads.wait_for(worker, between)
+    assert not worker.is_alive() and len(polls) >= 2
+
+
 def test_depth_must_be_positive() -> None:
     with pytest.raises(ValueError, match="depth"):
         Prefetch([], depth=0)

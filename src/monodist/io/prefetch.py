@@ -79,10 +79,14 @@ class Prefetch(Generic[T]):
             yield item
 
     def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        wait_for(self._thread, between=self._free_reader)
+        try:
+            self._stop.set()  # a Ctrl-C can land in here, before the flag is set ...
+        finally:
+            wait_for(self._thread, between=self._free_reader)
 
     def _free_reader(self) -> None:
-        """Take an item so a reader blocked on a full queue sees the stop."""
+        """Stop the reader (again: ... so each poll sets it) and take an item, so that a reader
+        blocked on a full queue sees the stop."""
+        self._stop.set()
         with contextlib.suppress(queue.Empty):
             self._queue.get_nowait()

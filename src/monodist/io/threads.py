@@ -17,13 +17,20 @@ POLL_S = 0.1  # how often the wait runs `between` (e.g. to free a thread blocked
 
 def wait_for(thread: threading.Thread, between: Callable[[], None] | None = None) -> None:
     """Join `thread`, calling `between` before each `POLL_S` wait; Ctrl-C meanwhile is raised
-    again after the thread has ended."""
+    again after the thread has ended.
+
+    The whole polling loop sits inside the `try`: Python takes a pending signal at a loop's
+    backward jump too, and one taken at a jump outside the `try` would leave the thread running
+    (a fresh-clone CI run saw `monodist batch` exit -6 instead of 130, once in four runs).
+    """
     interrupted = False
-    while thread.is_alive():
+    while True:
         try:
-            if between is not None:
-                between()
-            thread.join(POLL_S)
+            while thread.is_alive():
+                if between is not None:
+                    between()
+                thread.join(POLL_S)
+            break
         except KeyboardInterrupt:
             interrupted = True
     if interrupted:
