@@ -66,7 +66,8 @@ def found_by_height(
         np.add.at(total, band, 1)
         matched = match_detections(mine, truth, 0.5) >= 0
         np.add.at(loose, band, matched)
-        occlusion = np.clip([o.occluded for o in vehicles], 0, 2).astype(int)  # 3: unknown
+        # KITTI's 3 (unknown) counts as largely occluded
+        occlusion = np.clip([o.occluded for o in vehicles], 0, 2).astype(int)
         np.add.at(occ_total, occlusion, 1)
         np.add.at(occ_found, occlusion, matched)
         np.add.at(tight, band, match_detections(mine, truth, 0.7) >= 0)

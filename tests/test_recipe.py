@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from monodist.ap import inside_fraction
 from monodist.errors import MonodistError
 from monodist.train.augment import (
     AugmentConfig,
     copy_paste,
-    covered_share,
     kitti_strip,
     occluding_box,
     zoom_placement,
@@ -140,7 +140,7 @@ def test_dataset_occlusion_keeps_the_hidden_vehicle_and_adds_the_nearer_one() ->
                 continue
             assert len(after.targets) == len(before.targets) - hidden + 1
             nearer, rest = xyxy(after.targets)[-1], xyxy(after.targets)[:-1]
-            shares = covered_share(nearer, rest)
+            shares = inside_fraction(rest, nearer)[:, 0]  # of each, under the nearer
             assert (shares <= 0.6 + 1e-3).all()  # the rest shows at least 40 %
             behind += bool((shares > 0.05).any())  # the vehicle it stands in front of
     assert behind > 0

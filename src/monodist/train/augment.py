@@ -313,15 +313,6 @@ def occluding_box(
     return box
 
 
-def covered_share(box: np.ndarray, others: np.ndarray) -> np.ndarray:
-    """The share of each of `others`' (N, 4) areas that `box` covers."""
-    iw = np.minimum(box[2], others[:, 2]) - np.maximum(box[0], others[:, 0])
-    ih = np.minimum(box[3], others[:, 3]) - np.maximum(box[1], others[:, 1])
-    inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
-    areas = (others[:, 2] - others[:, 0]) * (others[:, 3] - others[:, 1])
-    return inter / np.maximum(areas, 1e-6)
-
-
 def _overlap(box: np.ndarray, others: np.ndarray) -> float:
     """Largest share of either box's area that `box` and one of `others` (N, 4) share."""
     if not len(others):

@@ -29,7 +29,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from monodist import kitti
-from monodist.ap import GroundTruth
+from monodist.ap import GroundTruth, inside_fraction
 from monodist.errors import MonodistError
 from monodist.preprocess import letterbox_shape
 from monodist.train.augment import (
@@ -39,7 +39,6 @@ from monodist.train.augment import (
     canvas_placement,
     clip_boxes,
     copy_paste,
-    covered_share,
     hflip,
     hsv_jitter,
     letterbox_placement,
@@ -382,7 +381,7 @@ class KittiDataset(Dataset[Sample]):
             canvas = canvas.copy()
             canvas[y1:y2, x1:x2] = cv2.resize(pixels, (x2 - x1, y2 - y1))
             placed = np.array([x1, y1, x2, y2], np.float32)
-            hidden = covered_share(placed, boxes) > 0.6
+            hidden = inside_fraction(boxes, placed)[:, 0] > 0.6  # share of each under it
             ignore = np.concatenate([ignore, boxes[hidden]])
             boxes = np.concatenate([boxes[~hidden], placed[None]])
             class_id = np.concatenate([class_id[~hidden], [crop[2]]])
