@@ -23,11 +23,12 @@ boxes at conf 0.25, so --conf 0.01 shows the cost of NMS with many candidates.
 With --clip, systems side by side on a video instead, each in its own process, in alternating
 rounds: monodist (the shipped fp32 and int8 models, or --model / --int8-model, on the CPU
 provider, each as `detect` runs it by default (two frames in the model at once,
-`monodist.cpu.model_streams`) and one frame at once, fp32 also on the OpenVINO plugin when it
-is installed; fused distance, tracking on, no frames written) beside Ultralytics
-(`--ultralytics PYTHON`: an environment with `ultralytics` installed, running
-`--ultralytics-model`, e.g. a dynamic yolov8n ONNX) and the official YOLOv7 `detect.py`
-(`--yolov7 REPO --yolov7-python PYTHON --yolov7-weights PT`, `--nosave`) where they are given.
+`monodist.cpu.model_streams`) and one frame at once, fp32 also on OpenVINO where it loads (the
+plugin, or the onnxruntime-openvino build this python runs); fused distance, tracking on, no
+frames written) beside Ultralytics (`--ultralytics PYTHON`: an environment with `ultralytics`
+installed, running `--ultralytics-model`, e.g. a dynamic yolov8n ONNX) and the official YOLOv7
+`detect.py` (`--yolov7 REPO --yolov7-python PYTHON --yolov7-weights PT`, `--nosave`) where they
+are given.
 Per run: start-up (process start to first frame), steady-state frames/s (after the first 10
 frames) and whole-process frames/s; the table has their medians and, per system, the median
 over rounds of its steady frames/s over monodist fp32's in the same round.
@@ -260,7 +261,7 @@ def systems(args: argparse.Namespace) -> dict[str, tuple[list[str], Path | None,
         "monodist int8, one frame at once": ("int8", "cpu", "1"),
     }
     if _openvino_loads():
-        runs["monodist fp32, OpenVINO plugin"] = ("fp32", "openvino", "auto")
+        runs["monodist fp32, OpenVINO"] = ("fp32", "openvino", "auto")
     given = {"fp32": args.model, "int8": args.int8_model}
     out = {}
     for name, (precision, device, streams) in runs.items():
@@ -283,8 +284,9 @@ def systems(args: argparse.Namespace) -> dict[str, tuple[list[str], Path | None,
 
 
 def _openvino_loads() -> bool:
-    """Whether `--device openvino` can run here: the plugin installed and loading, the same
-    check the detector makes (an installed plugin that fails to load is skipped, not run)."""
+    """Whether `--device openvino` can run here (the plugin installed and loading, or the
+    provider built into this onnxruntime), the same check the detector makes: one that fails
+    to load is skipped, not run."""
     from monodist import openvino
     from monodist.runtime import import_onnxruntime
 

@@ -149,6 +149,8 @@ def test_two_frames_at_once_on_half_the_cores_unless_threads_are_given() -> None
     assert model_streams(None, None, "cpu", cores=8) == (2, 4)
     assert model_streams(None, None, "cpu", cores=1) == (1, None)
     assert model_streams(None, 2, "cpu", cores=2) == (1, 2)  # --threads: one frame, as asked
-    assert model_streams(None, None, "openvino", cores=2) == (1, None)
+    # OpenVINO: two streams sharing its own threads (every core)
+    assert model_streams(None, None, "openvino", cores=2) == (2, None)
+    assert model_streams(None, None, "cuda", cores=2) == (1, None)
     assert model_streams(3, None, "cpu", cores=6) == (3, 2)  # --streams shares the cores
     assert model_streams(2, 3, "cpu", cores=2) == (2, 3)

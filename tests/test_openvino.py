@@ -38,12 +38,14 @@ def broken(installed: bool):
 
 def test_openvino_without_the_plugin_says_how_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "onnxruntime_ep_openvino", None)  # import fails
+    ort = import_onnxruntime()  # nor is it built in (as in onnxruntime-openvino)
+    monkeypatch.setattr(ort, "get_available_providers", lambda: [openvino.CPU_EP])
     openvino.load.cache_clear()
     try:
         with pytest.raises(MonodistError, match=r"pip install 'monodist\[openvino\]'") as err:
-            openvino.for_device(import_onnxruntime(), "openvino")
+            openvino.for_device(ort, "openvino")
         assert err.value.exit_code == 2
-        assert openvino.for_device(import_onnxruntime(), "auto") is None  # silently the CPU
+        assert openvino.for_device(ort, "auto") is None  # silently the CPU
     finally:
         openvino.load.cache_clear()
 
@@ -66,7 +68,8 @@ def test_a_cpu_the_plugin_does_not_serve_is_named() -> None:
         ]
 
     reason = openvino._no_device_reason(cpu_of("AMD"))
-    assert reason == "the OpenVINO plugin lists no device for this AMD CPU (it skips non-Intel)"
+    assert reason.startswith("the OpenVINO plugin lists no device for this AMD CPU (it skips")
+    assert "onnxruntime-openvino in place of onnxruntime" in reason  # what does run there
     assert openvino._no_device_reason(cpu_of("Intel")) == "the OpenVINO plugin found no CPU device"
 
 
@@ -95,7 +98,7 @@ def test_settings_go_through_the_load_config(
         def add_provider_for_devices(self, devices, options) -> None:
             calls.append((devices, options))
 
-    fake_cpu("FP32 BF16").configure(Options(), threads=2)
+    assert fake_cpu("FP32 BF16").configure(Options(), threads=2) == []  # the plugin: in options
     ((devices, options),) = calls
     assert devices == ["device"]
     config = json.loads(options["load_config"])["CPU"]
@@ -104,8 +107,45 @@ def test_settings_go_through_the_load_config(
         "INFERENCE_NUM_THREADS": "2",
         "CACHE_DIR": str(tmp_path / "openvino"),
     }
-    fake_cpu("FP32").configure(Options(), threads=None)
-    assert json.loads(calls[1][1]["load_config"])["CPU"]["INFERENCE_PRECISION_HINT"] == "f32"
+    fake_cpu("FP32").configure(Options(), threads=None, streams=2)
+    config = json.loads(calls[1][1]["load_config"])["CPU"]
+    assert config["INFERENCE_PRECISION_HINT"] == "f32" and config["NUM_STREAMS"] == "2"
+    assert "INFERENCE_NUM_THREADS" not in config  # OpenVINO's choice: every core
+
+
+def test_the_provider_built_into_onnxruntime_openvino(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """Intel's onnxruntime-openvino build has the provider inside (no plugin, no device list):
+    found by name, bf16 from the CPU's flags, settings in the provider's own options."""
+    from monodist.cpu import CpuFeatures
+
+    monkeypatch.setenv("MONODIST_CACHE", str(tmp_path))
+
+    class BuiltIn:  # the onnxruntime module of that build, as far as load() asks
+        @staticmethod
+        def get_available_providers() -> list[str]:
+            return [openvino.EP_NAME, openvino.CPU_EP]
+
+    ort = BuiltIn()
+    for flags, precision in (("avx2 avx512f avx512_bf16", "bf16"), ("avx2 avx512f", "fp32")):
+        cpu = CpuFeatures("AMD EPYC 9R14", frozenset(flags.split()))
+        monkeypatch.setattr(openvino, "cpu_features", lambda cpu=cpu: cpu)
+        openvino.load.cache_clear()
+        try:
+            found = openvino.load(ort)
+        finally:
+            openvino.load.cache_clear()
+        assert found.devices == () and found.name == "AMD EPYC 9R14"
+        assert found.precision == precision
+        assert (openvino.for_device(ort, "auto") is None) == (precision == "fp32")
+    providers = found.configure(object(), threads=2, streams=2)  # options untouched
+    (name, options), cpu_fallback = providers
+    assert (name, options["device_type"], cpu_fallback) == (
+        openvino.EP_NAME, "CPU", openvino.CPU_EP,
+    )  # fmt: skip
+    config = json.loads(options["load_config"])["CPU"]
+    assert config["NUM_STREAMS"] == "2" and config["INFERENCE_NUM_THREADS"] == "2"
 
 
 def detect_rows(tmp_path: Path, device: str) -> tuple[list[dict[str, str]], str]:

@@ -136,13 +136,15 @@ def model_streams(
     between the small layers of this model: `detect --no-frames` ran 1.11-1.42x the frames
     per second on a 640x360 and a 1280x720 clip and a KITTI PNG sequence, fp32 and int8 alike
     (docs/performance.md). Only 2 cores were measured; above that the same split is assumed.
+    OpenVINO too runs two at once, each in a stream of its own that shares its threads (1.17x
+    one frame at once on that clip, bf16); its threads stay OpenVINO's choice (every core).
     One frame at once where `--threads` is given (the user's choice of threads per run), on
-    one core, and on OpenVINO or CUDA, which schedule their own work. Given streams share the
-    cores unless `--threads` says otherwise.
+    one core, and on CUDA, which schedules its own work. Given streams share the cores unless
+    `--threads` says otherwise.
     """
     cores = usable_cores() if cores is None else cores
     if streams is None:
-        if threads is not None or device != "cpu" or cores < 2:
+        if threads is not None or device not in ("cpu", "openvino") or cores < 2:
             return 1, threads
         streams = 2
     if threads is None and device == "cpu" and streams > 1:

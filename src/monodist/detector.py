@@ -101,9 +101,11 @@ def resolve_device(device: str) -> str:
     return "openvino" if for_device(ort, "auto") is not None else device
 
 
-def _open_session(model: Path, device: str = "cpu", threads: int | None = None) -> Any:
+def _open_session(
+    model: Path, device: str = "cpu", threads: int | None = None, streams: int = 1
+) -> Any:
     """One onnxruntime InferenceSession on `device` (see `resolve_device` for auto), with its
-    providers checked."""
+    providers checked; `streams` concurrent runs are planned (OpenVINO sets up one stream each)."""
     ort = import_onnxruntime()
     if not model.is_file():
         raise MonodistError("model file not found", path=model)
@@ -114,10 +116,11 @@ def _open_session(model: Path, device: str = "cpu", threads: int | None = None) 
 
         openvino = for_device(ort, "openvino")
     available = ort.get_available_providers()
-    providers, need_cuda = ([], False) if openvino is not None else _providers(device, available)
     options = session_options(ort, threads)
     if openvino is not None:
-        openvino.configure(options, threads)
+        providers, need_cuda = openvino.configure(options, threads, streams), False
+    else:
+        providers, need_cuda = _providers(device, available)
     try:
         session = ort.InferenceSession(
             str(model), sess_options=options, providers=providers or None
@@ -196,9 +199,10 @@ class OnnxDetector:
     frame is letterboxed to (multiples of the stride); a fixed-shape model always runs at its
     shape. conf / iou: score threshold and NMS IoU. classes: keep only these class names.
     threads: onnxruntime intra-op threads (default: onnxruntime's choice, all cores). device:
-    cpu, cuda, cuda:N or auto. max_det: most boxes per frame, best first. tta: also run the
-    mirrored frame and fuse the two passes' boxes (`flip_fused`): twice the model time, for
-    tighter boxes and better distances (models/README.md).
+    cpu, openvino, cuda, cuda:N or auto. streams: frames the caller runs through the model at
+    once (OpenVINO gives each a stream of its own). max_det: most boxes per frame, best first.
+    tta: also run the mirrored frame and fuse the two passes' boxes (`flip_fused`): twice the
+    model time, for tighter boxes and better distances (models/README.md).
     """
 
     def __init__(
@@ -212,6 +216,7 @@ class OnnxDetector:
         classes: Sequence[str] | None = None,
         threads: int | None = None,
         device: str = "cpu",
+        streams: int = 1,
         max_det: int = 300,
         tta: bool = False,
     ) -> None:
@@ -221,7 +226,7 @@ class OnnxDetector:
         if max_det < 1:
             raise MonodistError(f"max_det must be at least 1, got {max_det}")
         self.model_path = model
-        self._session = _open_session(model, device, threads)
+        self._session = _open_session(model, device, threads, streams)
         self._box_noise = box_noise()  # monodist.depth.interval.BoxNoise, read once
         self.providers: list[str] = list(self._session.get_providers())
         # what runs the model, for the run summary: 'CPU provider', 'OpenVINO bf16', 'CUDA'

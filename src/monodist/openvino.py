@@ -1,17 +1,22 @@
 """The OpenVINO execution provider, an optional extra (`pip install 'monodist[openvino]'`).
 
-Intel's `onnxruntime-ep-openvino` package (MIT) is an onnxruntime plugin: its library is
-registered once per process (`register_execution_provider_library`) and a session picks its
-CPU device with `SessionOptions.add_provider_for_devices`; the model still goes in and out
-through the onnxruntime API, so nothing else in monodist changes. Settings go through the
-plugin's `load_config` (its older provider options are ignored with a warning): threads,
-inference precision and a compiled-model cache.
+It comes two ways, and the model goes in and out through the onnxruntime API either way, so
+nothing else in monodist changes:
+- Intel's `onnxruntime-ep-openvino` package (MIT) is a plugin for the plain onnxruntime: its
+  library is registered once per process (`register_execution_provider_library`) and a session
+  picks its CPU device with `SessionOptions.add_provider_for_devices`. Its 1.7-1.8 releases list
+  no device on AMD CPUs (their device factory skips non-Intel hardware).
+- Intel's `onnxruntime-openvino` package (MIT) is onnxruntime itself built with the provider
+  (and OpenVINO) inside, installed in place of `onnxruntime`; a session names the provider in
+  its providers list. It runs on AMD CPUs too.
+Settings go through OpenVINO's `load_config` either way: threads, inference precision,
+streams (frames in the model at once) and a compiled-model cache.
 
 Why optional and why not always: on CPUs with native bf16 (AVX-512 BF16, AMX) OpenVINO runs the
-fp32 model in bf16, 2.7x faster than the CPU provider on a Zen 4 EPYC with outputs within 0.01
-in objectness; without bf16 it runs fp32 at about the CPU provider's speed (1.0-1.2x on a
-Skylake-class Xeon, measured), so `--device auto` takes it only where the device reports BF16
-among its optimisation capabilities, and the wheel (53 MB) is not forced on anyone.
+fp32 model in bf16, 1.5-1.6x faster than the CPU provider's fp32 on a Zen 4 EPYC (2.7x in issue
+20's probe) with objectness within 0.003; without bf16 it runs fp32 at about the CPU provider's
+speed (1.0-1.2x on a Skylake-class Xeon, measured), so `--device auto` takes it only where the
+CPU has bf16, and the wheels (53-84 MB) are not forced on anyone.
 """
 
 from __future__ import annotations
@@ -26,12 +31,15 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from monodist.cpu import cpu_features
 from monodist.errors import MonodistError
 
 _log = logging.getLogger(__name__)
 
 EP_NAME = "OpenVINOExecutionProvider"
+CPU_EP = "CPUExecutionProvider"
 INSTALL_HINT = "pip install 'monodist[openvino]'"
+BUILT_IN_HINT = "onnxruntime-openvino in place of onnxruntime runs it there (docs/performance.md)"
 
 
 class OpenVinoUnavailable(Exception):
@@ -44,7 +52,9 @@ class OpenVinoUnavailable(Exception):
 
 @dataclass(frozen=True)
 class OpenVinoCpu:
-    """The plugin's CPU device: the OrtEpDevice handles and what OpenVINO says the CPU can do."""
+    """OpenVINO's CPU device and what it can do: the plugin's OrtEpDevice handles (none where the
+    provider is built into onnxruntime) and the capabilities OpenVINO reports (the plugin) or the
+    CPU's flags give (built in: that build has no device query)."""
 
     devices: tuple[Any, ...]
     name: str
@@ -62,16 +72,28 @@ class OpenVinoCpu:
     def label(self) -> str:
         return f"OpenVINO {self.precision}"
 
-    def configure(self, options: Any, threads: int | None) -> None:
-        """Select this device for a session, with its threads, precision and model cache."""
+    def configure(self, options: Any, threads: int | None, streams: int = 1) -> list[Any]:
+        """Select this device for a session, with its threads, precision, streams and model
+        cache: the session's providers list (empty for the plugin, whose device goes into
+        `options`).
+
+        `streams` > 1: that many concurrent runs of the session each get a stream of their own
+        (OpenVINO's NUM_STREAMS; the threads are shared among them), as `detect` runs two frames
+        at once (monodist.cpu.model_streams).
+        """
         config = {"INFERENCE_PRECISION_HINT": "bf16" if self.bf16 else "f32"}
         if threads is not None:
             config["INFERENCE_NUM_THREADS"] = str(threads)
+        if streams > 1:
+            config["NUM_STREAMS"] = str(streams)
         cache = cache_dir()
         if cache is not None:
             config["CACHE_DIR"] = str(cache)
         load_config = json.dumps({"CPU": config})
+        if not self.devices:  # built into onnxruntime: the provider's own options
+            return [(EP_NAME, {"device_type": "CPU", "load_config": load_config}), CPU_EP]
         options.add_provider_for_devices(list(self.devices), {"load_config": load_config})
+        return []
 
 
 def cache_dir() -> Path | None:
@@ -105,13 +127,19 @@ def _no_device_reason(ep_devices: Sequence[Any]) -> str:
     vendors = {str(d.device.vendor) for d in ep_devices if _is_cpu(d)}
     others = sorted(v for v in vendors if v and "intel" not in v.lower())
     if others:
-        return f"the OpenVINO plugin lists no device for this {others[0]} CPU (it skips non-Intel)"
+        return (
+            f"the OpenVINO plugin lists no device for this {others[0]} CPU (it skips non-Intel); "
+            + BUILT_IN_HINT
+        )
     return "the OpenVINO plugin found no CPU device"
 
 
 @functools.cache
 def load(ort: ModuleType) -> OpenVinoCpu:
-    """Register the plugin with onnxruntime (once per process) and find its CPU device."""
+    """OpenVINO's CPU device: the provider built into this onnxruntime, else the plugin,
+    registered with onnxruntime (once per process)."""
+    if EP_NAME in ort.get_available_providers():  # onnxruntime-openvino (plugins are not listed)
+        return _built_in()
     try:
         import onnxruntime_ep_openvino as plugin
     except ImportError:
@@ -132,6 +160,14 @@ def load(ort: ModuleType) -> OpenVinoCpu:
     meta = dict(cpus[0].ep_metadata)
     capabilities = frozenset(meta.get("OPTIMIZATION_CAPABILITIES", "").split())
     return OpenVinoCpu(tuple(cpus[:1]), meta.get("FULL_DEVICE_NAME", "CPU"), capabilities)
+
+
+def _built_in() -> OpenVinoCpu:
+    """The provider inside onnxruntime-openvino: OpenVINO finds bf16 where the CPU's flags say
+    AVX-512 BF16 or AMX (it offers no device query through onnxruntime)."""
+    cpu = cpu_features()
+    capabilities = {"FP32", "INT8"} | ({"BF16"} if cpu.bf16 else set())
+    return OpenVinoCpu((), cpu.model, frozenset(capabilities))
 
 
 @functools.cache

@@ -145,8 +145,9 @@ def model_path(
 ) -> tuple[Path, str]:
     """The model file to run and how it was chosen, e.g. 'int8 (VNNI)' for the shipped one.
 
-    On OpenVINO `auto` takes the fp32 model: the plugin runs it in bf16 where the CPU has bf16,
-    faster than the int8 copy there (15.7 ms against 35-39 ms on a Zen 4 EPYC)."""
+    On OpenVINO `auto` takes the fp32 model: OpenVINO runs it in bf16 where the CPU has bf16,
+    at fp32's accuracy and faster than the int8 copy (Zen 4 EPYC, bare model at 224x736: 13.8
+    ms against the CPU provider's int8 16.1 and fp32 22.0; docs/performance.md)."""
     if model is not None:
         if precision != Precision.auto:
             raise MonodistError("--precision picks a shipped model; with --model the file decides")

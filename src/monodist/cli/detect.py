@@ -233,6 +233,7 @@ def detect(
             classes=split_classes(classes),
             threads=threads,
             device=device_name,
+            streams=streams,
             tta=tta,
         )
         summary = pipeline.run(
