@@ -13,10 +13,10 @@ Settings go through OpenVINO's `load_config` either way: threads, inference prec
 streams (frames in the model at once) and a compiled-model cache.
 
 Why optional and why not always: on CPUs with native bf16 (AVX-512 BF16, AMX) OpenVINO runs the
-fp32 model in bf16, 1.5-1.6x faster than the CPU provider's fp32 on a Zen 4 EPYC (2.7x in issue
-20's probe) with objectness within 0.003; without bf16 it runs fp32 at about the CPU provider's
-speed (1.0-1.2x on a Skylake-class Xeon, measured), so `--device auto` takes it only where the
-CPU has bf16, and the wheels (53-84 MB) are not forced on anyone.
+fp32 model in bf16, 1.5-1.7x faster than the CPU provider's fp32 on a Zen 4 EPYC (2.7x in issue
+20's probe) with validation AP within 0.005 of fp32's; without bf16 it runs fp32 at about the
+CPU provider's speed (1.0-1.2x on a Skylake-class Xeon, measured), so `--device auto` takes it
+only where the CPU has bf16, and the wheels (53-84 MB) are not forced on anyone.
 """
 
 from __future__ import annotations
@@ -138,7 +138,7 @@ def _no_device_reason(ep_devices: Sequence[Any]) -> str:
 def load(ort: ModuleType) -> OpenVinoCpu:
     """OpenVINO's CPU device: the provider built into this onnxruntime, else the plugin,
     registered with onnxruntime (once per process)."""
-    if EP_NAME in ort.get_available_providers():  # onnxruntime-openvino (plugins are not listed)
+    if EP_NAME in ort.get_available_providers():  # compiled in: onnxruntime-openvino
         return _built_in()
     try:
         import onnxruntime_ep_openvino as plugin
