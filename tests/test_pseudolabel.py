@@ -36,6 +36,7 @@ from monodist.train.pseudolabel import (
 from monodist.train.teachers import (
     COCO_NAMES,
     TEACHER_SPECS,
+    TilingConfig,
     decode_fastestdet,
     decode_nanodet,
     decode_yolo_fastestv2,
@@ -165,6 +166,22 @@ def test_fastestdet_finds_the_labelled_cars_of_kitti_000008() -> None:
     assert len(truth) == 6
     best = box_iou(truth, cars.xyxy).max(axis=1)
     assert (best >= 0.5).all(), f"IoU of each labelled car with its best FastestDet box: {best}"
+    assert (cars.xyxy[:, 2] <= 1242).all() and (cars.xyxy[:, 3] <= 375).all()
+
+
+def test_a_small_pass_runs_unless_the_whole_frame_pass_covers_it() -> None:
+    """KITTI at 0.6 is shorter than a tile: beside the whole-frame pass it adds nothing and is
+    skipped; alone (a teacher at a student's scale) it runs as one row of padded tiles."""
+    (teacher,) = load_teachers(TEACHERS)
+    frame = cv2.imread(str(KITTI / "image_2" / "000008.png"))
+    whole = teacher(frame, TilingConfig(scales=(0.0,)))
+    both = teacher(frame, TilingConfig(scales=(0.6, 0.0)))
+    np.testing.assert_array_equal(both.xyxy, whole.xyxy)
+    alone = teacher(frame, TilingConfig(scales=(0.6,)))
+    cars = alone[(alone.class_id == CAR) & (alone.score >= 0.5)]
+    truth = np.array([o.bbox for o in read_labels(KITTI / "label_2" / "000008.txt")
+                      if o.type == "Car"])  # fmt: skip
+    assert (box_iou(truth, cars.xyxy).max(axis=1) >= 0.5).sum() >= 3  # frame pixels, not 0.6x
     assert (cars.xyxy[:, 2] <= 1242).all() and (cars.xyxy[:, 3] <= 375).all()
 
 

@@ -289,9 +289,11 @@ class TilingConfig:
     the teacher's input size. The special value 0 means "the whole frame in one square". A box
     that touches a tile edge inside the frame is dropped (it is cut; a neighbouring tile or the
     next coarser scale sees the whole object), so tiles need no merging beyond NMS. A shrinking
-    scale (0 < s < 1) whose frame is shorter than one tile is skipped: it would be little more
-    than the whole-frame pass (KITTI at 0.5 is 621x188; on the 13 KITTI frames dropping it kept
-    the ensemble's vehicle AP and halved the duplicate ignore boxes).
+    scale (0 < s < 1) whose frame is shorter than one tile is skipped where the whole-frame pass
+    is among the scales: it would be little more than that pass (KITTI at 0.5 is 621x188; on the
+    13 KITTI frames dropping it kept the ensemble's vehicle AP and halved the duplicate ignore
+    boxes). Alone it runs as one row of tiles, padded below: a teacher at a student's input
+    scale (`benchmarks/detector_val.py --scales 0.593`: KITTI as the default model sees it).
     """
 
     scales: tuple[float, ...] = (1.0, 0.5, 0.0)
@@ -342,11 +344,12 @@ class Teacher:
         """Detections (COCO names, frame pixels) of the road classes, NMS'd per class group."""
         tiling = tiling or TilingConfig()
         height, width = frame.shape[:2]
+        whole_frame_pass = any(scale <= 0 for scale in tiling.scales)
         all_xyxy, all_score, all_cls = [], [], []
         for scale in tiling.scales:
             s = self.size / max(height, width) if scale <= 0 else scale
-            if 0 < scale < 1 and min(height, width) * s < self.size:
-                continue
+            if 0 < scale < 1 and min(height, width) * s < self.size and whole_frame_pass:
+                continue  # little more than the whole-frame pass the tiling has too
             if self.size < min(height, width) * s <= self.size * (1 + tiling.snap):
                 s = self.size / min(height, width)
             xyxy, score, cls = self._one_scale(frame, s, tiling)
