@@ -39,7 +39,7 @@ _log = logging.getLogger(__name__)
 EP_NAME = "OpenVINOExecutionProvider"
 CPU_EP = "CPUExecutionProvider"
 INSTALL_HINT = "pip install 'monodist[openvino]'"
-BUILT_IN_HINT = "onnxruntime-openvino in place of onnxruntime runs it there (docs/performance.md)"
+BUILT_IN_HINT = "onnxruntime-openvino in place of onnxruntime runs it there (README, Set-up)"
 
 
 class OpenVinoUnavailable(Exception):
