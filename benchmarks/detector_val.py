@@ -5,7 +5,8 @@ DontCare ignored, the `vehicle` group of Car, Van and Truck labels against any v
 the by-drive validation frames of `benchmarks/detector_data.py` (OUT/val/object, drives that no
 training input came from), and gets the distances of the default method on its matched boxes
 (IoU >= 0.5, score >= 0.25). The teachers run as in the pseudo-label recipe (native resolution,
-tiles) and their ensemble is the weighted boxes fusion that wrote the training labels. With
+tiles) and their ensemble is the weighted boxes fusion that wrote the training labels;
+`--scales 0.593` runs them on the model's own pixels instead (KITTI at 736x224). With
 `--tracking`, the models also run end to end on tracking sequence 0002 (OUT/val/tracking): Car
 IDF1 with their own boxes, beside the labelled boxes'. `--intervals` adds each AP's 95 %
 bootstrap interval over the frames, and the sequence's Car IDF1 and MOTA intervals (`monodist
