@@ -72,7 +72,7 @@ def found_by_height(
         np.add.at(occ_found, occlusion, matched)
         np.add.at(tight, band, match_detections(mine, truth, 0.7) >= 0)
         near = box_iou(mine.xyxy, labels).max(1) >= 0.3 if len(labels) else np.zeros(len(mine))
-        inside = (inside_fraction(mine.xyxy, regions) >= REGION_OVERLAP).any(1)
+        inside = (inside_fraction(mine.xyxy, regions) > REGION_OVERLAP).any(1)
         stray += int((~near & ~inside).sum())
     return total, loose, tight, stray, occ_total, occ_found
 

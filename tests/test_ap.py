@@ -92,6 +92,37 @@ def test_false_positive_inside_dontcare_is_not_counted() -> None:
     assert with_region.ap[0] == 1.0 and with_region.n_fp[0] == 0
 
 
+def test_dontcare_excuses_by_the_metrics_own_threshold() -> None:
+    # KITTI devkit: a false positive is excused where more than MIN_OVERLAP of it (the IoU bar
+    # of the metric, 0.7 for AP70) lies inside a DontCare region
+    region = [400.0, 100.0, 500.0, 200.0]
+    stray = [340.0, 120.0, 440.0, 180.0]  # 40 % of it inside
+    half_in = [350.0, 120.0, 450.0, 180.0]  # 50 % inside: not more than 0.5
+    most_in = [370.0, 120.0, 470.0, 180.0]  # 70 % inside: not more than 0.7
+    truth = [GroundTruth([CAR_A], [0], ignore_regions=[region])]
+    for box, ap50, ap70 in ((stray, 0.5, 0.5), (half_in, 0.5, 0.5), (most_in, 1.0, 0.5)):
+        detections = [dets([box, CAR_A], [0.95, 0.6], [0, 0])]  # the stray box ranks first
+        assert evaluate_ap(detections, truth, NAMES, 0.5).ap[0] == pytest.approx(ap50)
+        assert evaluate_ap(detections, truth, NAMES, 0.7).ap[0] == pytest.approx(ap70)
+    lenient = evaluate_ap(detections, truth, NAMES, 0.7, region_overlap=0.5)
+    assert lenient.ap[0] == 1.0
+
+
+def test_equal_scores_do_not_make_ap_depend_on_frame_order() -> None:
+    # a true and a false positive of the same score: one threshold takes both (precision 1/2),
+    # whichever frame comes first
+    far = [700.0, 100.0, 760.0, 150.0]
+    hit, miss = dets([CAR_A], [0.8], [0]), dets([far], [0.8], [0])
+    truth = GroundTruth([CAR_A], [0])
+    empty = GroundTruth(np.zeros((0, 4)), [])
+    first = evaluate_ap([hit, miss], [truth, empty], NAMES).ap[0]
+    second = evaluate_ap([miss, hit], [empty, truth], NAMES).ap[0]
+    assert first == second == pytest.approx(0.5)
+    both = np.array([[0, 1], [1, 0]])
+    np.testing.assert_allclose(resampled_ap([hit, miss], [truth, empty], both), [0.5, 0.5])
+    assert average_precision(np.array([True, False]), np.array([0.8, 0.8]), 1) == 0.5
+
+
 def test_ignored_truth_is_neither_missed_nor_a_false_positive() -> None:
     truth = GroundTruth(np.array([CAR_A, CAR_B]), np.array([0, 0]), ignore=np.array([False, True]))
     missed_ignored = evaluate_ap([dets([CAR_A], [0.9], [0])], [truth], NAMES)

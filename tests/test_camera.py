@@ -203,6 +203,18 @@ def test_json_variants(tmp_path: Path) -> None:
     assert (_pinhole(intr), intr.dist_coeffs) == ((900, 905, 480, 270), (0.1, 0.0, 0.0, 0.0))
 
 
+def test_ros2_and_flat_width_height_give_the_image_size(tmp_path: Path) -> None:
+    # ROS 2 CameraInfo names the size width/height (ROS 1: image_width/height); without it a
+    # calibration of another resolution would not be rescaled to the frames
+    ros2 = "height: 480\nwidth: 640\nk: [600.5, 0, 320.1, 0, 601.2, 240.3, 0, 0, 1]\n"
+    intr = load_calib(_write(tmp_path, ros2, "ros2.yaml"))
+    assert intr.image_size == (640, 480)
+    flat = {"fx": 900, "fy": 905, "cx": 480, "cy": 270, "width": 960, "height": 540}
+    intr = load_calib(_write(tmp_path, json.dumps(flat), "flat.json"))
+    assert (_pinhole(intr), intr.image_size) == ((900, 905, 480, 270), (960, 540))
+    assert _pinhole(intr.scaled_to(1920, 1080)) == (1800, 1810, 960.5, 540.5)  # pixel centres
+
+
 def test_format_is_detected_by_content_not_extension(tmp_path: Path) -> None:
     shutil.copy(UDACITY, tmp_path / "calib.txt")
     shutil.copy(OBJECT, tmp_path / "calib.json")

@@ -212,6 +212,22 @@ def test_vehicle_group_is_class_agnostic_and_van_is_not_a_car_miss() -> None:
     assert ap["Truck"]["ap50"] == 0.0  # the truck itself was not found as a truck
 
 
+def test_vehicle_group_holds_only_the_classes_evaluated() -> None:
+    # --classes Car: the vehicle group's AP counts cars, as its distances do; a truck is then
+    # neither a miss nor, when found, a false positive
+    objects = [
+        kitti.parse_label_line(label("Car", (0, 0, 10, 10), 20), "x", 1),
+        kitti.parse_label_line(label("Truck", (20, 0, 30, 10), 20), "x", 2),
+    ]
+    car = Detections(np.array([[0, 0, 10, 10]]), np.array([0.8]), np.array([0]), FAKE_NAMES)
+    assert detection_ap([car], [objects], ("vehicle",))["vehicle"]["ap50"] == 0.5
+    only_cars = detection_ap([car], [objects], ("vehicle",), classes=("Car", "Pedestrian"))
+    assert only_cars["vehicle"] == {"ap50": 1.0, "ap70": 1.0, "n_gt": 1}
+    both = Detections(np.array([[20, 0, 30, 10], [0, 0, 10, 10]]), np.array([0.9, 0.8]),
+                      np.array([0, 0]), FAKE_NAMES)  # fmt: skip
+    assert detection_ap([both], [objects], ("vehicle",), classes=("Car",))["vehicle"]["ap50"] == 1
+
+
 def test_resampled_vehicle_ap_follows_the_groups_rules() -> None:
     objects = [
         kitti.parse_label_line(label("Truck", (0, 0, 10, 10), 20), "x", 1),

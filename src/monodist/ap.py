@@ -7,9 +7,12 @@ Used by the trainer's validation and by `monodist eval`, so no torch. The rules:
   a true positive. A second detection of the same box is a false positive.
 - Ground truth marked `ignore` (e.g. too small, or a neighbouring class) is neither a miss nor a
   hit: a detection that matches it is dropped from the ranking, as in the KITTI devkit.
-- Ignore regions (KITTI DontCare) are class-agnostic: an otherwise false-positive detection whose
-  area lies at least `region_overlap` inside one is dropped too (the devkit's rule, intersection
-  over the detection's area).
+- Ignore regions (KITTI DontCare) are class-agnostic: an otherwise false-positive detection
+  whose area lies more than `region_overlap` inside one is dropped too. As in the devkit
+  (`evaluate_object.cpp`: `boxoverlap(det, dc, 0) > MIN_OVERLAP`), the share is the intersection
+  over the detection's area and the bar is the metric's own IoU threshold unless given.
+- Detections of equal score enter the ranking together: precision and recall are read after the
+  last of them, so the AP does not depend on the order of frames.
 - AP is the area under the precision envelope at every recall step ("all-point" interpolation,
   PASCAL VOC 2010+), not the 11- or 40-point sampled variants.
 """
@@ -24,7 +27,9 @@ import numpy as np
 from monodist.detections import Detections
 
 TP, FP, IGNORED = 1, 0, -1
-REGION_OVERLAP = 0.5  # share of a box inside a DontCare region that excuses it (KITTI devkit)
+# share of a track's box inside a DontCare region that excuses it (KITTI tracking devkit; the
+# detection AP uses its IoU threshold instead, as the object devkit does)
+REGION_OVERLAP = 0.5
 
 
 @dataclass(frozen=True)
@@ -100,9 +105,12 @@ def match_frame(
     truth_ignore: np.ndarray,
     ignore_regions: np.ndarray,
     iou_threshold: float = 0.5,
-    region_overlap: float = REGION_OVERLAP,
+    region_overlap: float | None = None,
 ) -> np.ndarray:
-    """Label each detection of one class in one frame TP (1), FP (0) or IGNORED (-1)."""
+    """Label each detection of one class in one frame TP (1), FP (0) or IGNORED (-1).
+
+    region_overlap: the share of a box inside an ignore region that excuses it (strictly more
+    than; None: iou_threshold, the devkit's rule)."""
     labels = np.full(len(xyxy), FP, np.int64)
     if not len(xyxy):
         return labels
@@ -120,7 +128,8 @@ def match_frame(
     fp = labels == FP
     if fp.any() and len(ignore_regions):
         inside = inside_fraction(np.asarray(xyxy)[fp], ignore_regions)
-        labels[np.flatnonzero(fp)[(inside >= region_overlap).any(1)]] = IGNORED
+        bar = iou_threshold if region_overlap is None else region_overlap
+        labels[np.flatnonzero(fp)[(inside > bar).any(1)]] = IGNORED
     return labels
 
 
@@ -138,16 +147,21 @@ def average_precision(tp: np.ndarray, score: np.ndarray, n_gt: int) -> float:
     if n_gt <= 0:
         return float("nan")
     order = np.argsort(-np.asarray(score), kind="stable")
-    hits = np.asarray(tp, bool)[order]
-    tp_cum = np.cumsum(hits)
-    recall = tp_cum / n_gt
-    precision = tp_cum / np.arange(1, len(hits) + 1)
-    return _envelope_area(recall, precision)
+    last = _last_of_ties(np.asarray(score)[order])
+    tp_cum = np.cumsum(np.asarray(tp, bool)[order])[last]
+    return _envelope_area(tp_cum / n_gt, tp_cum / (last + 1))
+
+
+def _last_of_ties(ranked_score: np.ndarray) -> np.ndarray:
+    """Positions in a ranking (scores sorted high to low) where a run of equal scores ends:
+    the only places a threshold on the score can cut it, so the only points of the curve."""
+    s = np.asarray(ranked_score)
+    return np.r_[np.flatnonzero(s[1:] != s[:-1]), len(s) - 1] if len(s) else np.zeros(0, int)
 
 
 def _envelope_area(recall: np.ndarray, precision: np.ndarray) -> float:
     """Area under the precision envelope (the best precision at this recall or any higher
-    one), recall and precision taken after each detection in score order."""
+    one), recall and precision taken at each score threshold, high to low."""
     mrec = np.concatenate([[0.0], recall, [1.0]])
     mpre = np.concatenate([[0.0], precision, [0.0]])
     mpre = np.maximum.accumulate(mpre[::-1])[::-1]
@@ -160,7 +174,7 @@ def _frame_labels(
     truths: Sequence[GroundTruth],
     class_id: int,
     iou_threshold: float,
-    region_overlap: float,
+    region_overlap: float | None,
 ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
     """Frame by frame, one class: its detections' TP / FP / IGNORED labels (match_frame) and
     scores, and (F,) the counted ground truth of each frame."""
@@ -183,7 +197,7 @@ def evaluate_ap(
     truths: Sequence[GroundTruth],
     names: Sequence[str],
     iou_threshold: float = 0.5,
-    region_overlap: float = REGION_OVERLAP,
+    region_overlap: float | None = None,
 ) -> APResult:
     """AP per class over frames; detections[i] and truths[i] belong to the same frame."""
     if len(detections) != len(truths):
@@ -242,7 +256,7 @@ def resampled_ap(
     truths: Sequence[GroundTruth],
     indices: np.ndarray,
     iou_threshold: float = 0.5,
-    region_overlap: float = REGION_OVERLAP,
+    region_overlap: float | None = None,
 ) -> np.ndarray:
     """(R,) AP of class 0 on each row of `indices` (resample_frames), NaN where a resample
     holds no counted ground truth.
@@ -251,23 +265,26 @@ def resampled_ap(
     detection by how often its frame was drawn. A detection drawn k times is k equal entries
     of the ranking, and all-point AP only reads the precision after the last of them (the
     envelope takes the highest precision at or above each recall), so the weighted cumulative
-    sums give the AP of the resample exactly, up to the order of equal scores."""
+    sums give the AP of the resample exactly (read, as in average_precision, where a run of
+    equal scores ends)."""
     if len(detections) != len(truths):
         raise ValueError(f"{len(detections)} detection frames but {len(truths)} truth frames")
     labels, scores, n_gt = _frame_labels(detections, truths, 0, iou_threshold, region_overlap)
     label = np.concatenate([np.zeros(0, np.int64), *labels])
     frame = np.repeat(np.arange(len(truths)), [len(x) for x in labels])
     kept = label != IGNORED
-    order = np.argsort(-np.concatenate([np.zeros(0), *scores])[kept], kind="stable")
+    score = np.concatenate([np.zeros(0), *scores])[kept]
+    order = np.argsort(-score, kind="stable")
     hit, frame = (label[kept] == TP)[order], frame[kept][order]
+    last = _last_of_ties(score[order])
     out = np.full(len(indices), np.nan)
     for r, row in enumerate(np.asarray(indices)):
         drawn = np.bincount(row, minlength=len(truths))  # (F,) times each frame is drawn
         total_gt = int(drawn @ n_gt)
         if total_gt == 0:
             continue
-        weight = drawn[frame]
-        ranked = weight > 0  # the detections of the frames drawn, each once with its weight
-        tp_cum = np.cumsum(weight * hit)[ranked]
-        out[r] = _envelope_area(tp_cum / total_gt, tp_cum / np.cumsum(weight)[ranked])
+        weight = drawn[frame]  # a frame not drawn weighs 0: its detections add nothing
+        tp_cum, n_cum = np.cumsum(weight * hit)[last], np.cumsum(weight)[last]
+        some = n_cum > 0  # thresholds above every drawn detection are no point of the curve
+        out[r] = _envelope_area(tp_cum[some] / total_gt, tp_cum[some] / n_cum[some])
     return out

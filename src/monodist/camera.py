@@ -482,9 +482,9 @@ def _kitti_values(entries: dict[str, list[list[str]]], key: str, path: Path, n: 
 
 
 # OpenCV-style mappings (JSON, YAML, XML). Names seen in OpenCV samples, ROS camera_info,
-# nuScenes (camera_intrinsic) and hand-written files.
-_K_KEYS = ("camera_matrix", "K", "camera_intrinsic", "cameraMatrix", "intrinsic_matrix")
-_D_KEYS = ("dist_coeffs", "distortion_coefficients", "D", "distCoeffs", "dist")
+# ROS 2 CameraInfo messages (k, d), nuScenes (camera_intrinsic) and hand-written files.
+_K_KEYS = ("camera_matrix", "K", "k", "camera_intrinsic", "cameraMatrix", "intrinsic_matrix")
+_D_KEYS = ("dist_coeffs", "distortion_coefficients", "D", "d", "distCoeffs", "dist")
 # Distortion models that are OpenCV's pinhole model (cv2.undistort); fisheye models are not.
 _PINHOLE_MODELS = ("plumb_bob", "rational_polynomial", "radtan", "radial-tangential", "opencv")
 
@@ -659,9 +659,11 @@ def _from_mapping(path: Path, data: Mapping[str, Any]) -> Intrinsics:
     try:
         if "image_size" in data:
             size = _image_size(_numbers(_flatten(data["image_size"]), "image_size", path))
-        elif "image_width" in data and "image_height" in data:
-            wh = _numbers([data["image_width"], data["image_height"]], "image_width/height", path)
-            size = _image_size(wh)
+        else:  # ROS camera_info YAML: image_width/height; ROS 2 CameraInfo, flat JSON: width/height
+            for w, h in (("image_width", "image_height"), ("width", "height")):
+                if w in data and h in data:
+                    size = _image_size(_numbers([data[w], data[h]], f"{w}/{h}", path))
+                    break
     except IntrinsicsError as e:
         raise MonodistError(e.message, path=path) from None
     return _from_matrix(matrix, what, path, image_size=size, dist=dist)

@@ -71,9 +71,11 @@ PAPER_FIGURES: dict[str, float] = {"abs_rel": 0.134, "sq_rel": 1.528, "rmse": 4.
 PAPER_BIN_ABS_REL: dict[str, float] = {"0-10": 0.117, "10-20": 0.139, ">20": 0.173}
 
 
-def group_members(group: str) -> tuple[str, ...]:
-    """The KITTI classes a report group counts: the vehicle group's three, or the class itself."""
-    return VEHICLES if group == VEHICLE_GROUP else (group,)
+def group_members(group: str, classes: Sequence[str] = VEHICLES) -> tuple[str, ...]:
+    """The KITTI classes a report group counts: the vehicle group's (those of VEHICLES among the
+    classes evaluated, so `--classes Car,Pedestrian` scores it on cars alone, as its distances
+    are), or the class itself."""
+    return tuple(c for c in VEHICLES if c in classes) if group == VEHICLE_GROUP else (group,)
 
 
 @dataclass(frozen=True)
@@ -262,7 +264,7 @@ def _evaluate_tracks(config: EvalConfig, layout: str, start: float) -> EvalResul
     files = mot_files(config.pred_tracks, list(by_seq))  # type: ignore[arg-type]
     tracks = {seq: read_mot(path, len(by_seq[seq])) for seq, path in files.items()}
     groups = (VEHICLE_GROUP,)
-    tracking = TrackingEvaluation(groups, config.fps, config.max_depth_m)
+    tracking = TrackingEvaluation(groups, config.fps, config.max_depth_m, classes=config.classes)
     no_boxes = (np.zeros(0, np.int64), np.zeros((0, 4), np.float32))
     for seq, seq_frames in by_seq.items():
         for frame in seq_frames:
@@ -333,21 +335,28 @@ def match_detections(
     return matched
 
 
-def model_class_groups(names: Sequence[str], groups: Sequence[str]) -> dict[str, np.ndarray]:
+def model_class_groups(
+    names: Sequence[str], groups: Sequence[str], classes: Sequence[str] = VEHICLES
+) -> dict[str, np.ndarray]:
     """group -> the model's class ids that count for it (by name, COCO aliases mapped)."""
     kitti_of = [kitti_class(n) for n in names]
     out = {}
     for group in groups:
-        members = group_members(group)
+        members = group_members(group, classes)
         out[group] = np.array([i for i, k in enumerate(kitti_of) if k in members], np.int64)
     return out
 
 
-def ground_truth(objects: Sequence[kitti.KittiObject], group: str) -> GroundTruth:
+def ground_truth(
+    objects: Sequence[kitti.KittiObject], group: str, classes: Sequence[str] = VEHICLES
+) -> GroundTruth:
     """One frame's labels as one group's AP scores them: its members counted, neighbouring
-    classes ignored (NEIGHBOURS), DontCare boxes as ignore regions."""
-    counted = group_members(group)
+    classes ignored (NEIGHBOURS; for the vehicle group, the vehicle classes not evaluated),
+    DontCare boxes as ignore regions."""
+    counted = group_members(group, classes)
     neighbours = NEIGHBOURS.get(group, ())
+    if group == VEHICLE_GROUP:
+        neighbours = tuple(c for c in VEHICLES if c not in counted)
     boxes = [o for o in objects if o.type in counted or o.type in neighbours]
     return GroundTruth(
         xyxy=np.array([o.bbox for o in boxes], np.float32).reshape(-1, 4),
@@ -363,16 +372,18 @@ def detection_ap(
     detections: Sequence[Detections],
     objects: Sequence[Sequence[kitti.KittiObject]],
     groups: Sequence[str],
+    classes: Sequence[str] = VEHICLES,
 ) -> dict[str, dict[str, float | int | None]]:
-    """{group: {"ap50", "ap70", "n_gt"}} over frames (detections[i] and objects[i] one frame).
+    """{group: {"ap50", "ap70", "n_gt"}} over frames (detections[i] and objects[i] one frame);
+    classes: those evaluated, which the vehicle group is made of (group_members).
 
     AP is None where the model has no class for the group or no box of it is labelled.
     """
     names = detections[0].names if detections else ()
-    ids = model_class_groups(names, groups)
+    ids = model_class_groups(names, groups, classes)
     out: dict[str, dict[str, float | int | None]] = {}
     for group in groups:
-        mine, truths = _one_class(detections, objects, group, ids[group])
+        mine, truths = _one_class(detections, objects, group, ids[group], classes)
         entry: dict[str, float | int | None] = {}
         for iou in AP_IOUS:
             result = evaluate_ap(mine, truths, (group,), iou_threshold=iou)
@@ -412,13 +423,14 @@ def resampled_detection_ap(
     objects: Sequence[Sequence[kitti.KittiObject]],
     group: str,
     indices: np.ndarray,
+    classes: Sequence[str] = VEHICLES,
 ) -> dict[str, np.ndarray]:
     """{"ap50": (R,), "ap70": (R,)}: one group's AP, by detection_ap's rules, on each row of
     frame indices (`monodist.ap.resample_frames`), for bootstrap intervals and paired
     comparisons of detectors on the same frames (benchmarks/compare_detectors.py)."""
     names = detections[0].names if detections else ()
-    ids = model_class_groups(names, (group,))[group]
-    mine, truths = _one_class(detections, objects, group, ids)
+    ids = model_class_groups(names, (group,), classes)[group]
+    mine, truths = _one_class(detections, objects, group, ids, classes)
     return {
         f"ap{round(iou * 100)}": resampled_ap(mine, truths, indices, iou_threshold=iou)
         for iou in AP_IOUS
@@ -430,11 +442,12 @@ def _one_class(
     objects: Sequence[Sequence[kitti.KittiObject]],
     group: str,
     class_ids: np.ndarray,
+    classes: Sequence[str],
 ) -> tuple[list[Detections], list[GroundTruth]]:
     """The group's boxes relabelled class 0 and its ground truth, frame by frame."""
     mine = [d[np.isin(d.class_id, class_ids)] for d in detections]
     mine = [d.with_fields(class_id=np.zeros(len(d), np.int64), names=(group,)) for d in mine]
-    return mine, [ground_truth(objs, group) for objs in objects]
+    return mine, [ground_truth(objs, group, classes) for objs in objects]
 
 
 def evaluate(
@@ -492,7 +505,9 @@ def evaluate(
     if layout == "tracking" and config.track:
         from monodist.track.evaluation import TrackingEvaluation
 
-        tracking = TrackingEvaluation(groups, config.fps, config.max_depth_m)
+        tracking = TrackingEvaluation(
+            groups, config.fps, config.max_depth_m, classes=config.classes
+        )
     for frame in progress(frames) if progress else frames:
         if frame.calib not in calibs:
             calibs[frame.calib] = load_calib(frame.calib, "P2")
@@ -501,7 +516,7 @@ def evaluate(
         labelled = [frame.objects[i] for i in keep]
         in_range = np.array([0 < o.location[2] <= config.max_depth_m for o in labelled], bool)
         for group in groups:
-            members = group_members(group)
+            members = group_members(group, config.classes)
             n_labelled[group] += sum(o.type in members for o in compress(labelled, in_range))
         if config.gt_boxes:  # the labelled boxes are the detections, matched to themselves
             boxes = _gt_detections(labelled, config.classes)
@@ -539,12 +554,18 @@ def evaluate(
             tracking.add(
                 frame.key, labelled, track_ids, results[config.distance], matched, frame.objects
             )
-    detection = None if config.gt_boxes else detection_ap(all_dets, all_objects, groups)
+    detection = (
+        None if config.gt_boxes else detection_ap(all_dets, all_objects, groups, config.classes)
+    )
     if config.intervals:
         indices = frame_resamples(frames, layout)
         for group, entry in (detection or {}).items():
             usable = indices is not None and entry["ap50"] is not None
-            draws = resampled_detection_ap(all_dets, all_objects, group, indices) if usable else {}
+            draws = (
+                resampled_detection_ap(all_dets, all_objects, group, indices, config.classes)
+                if usable
+                else {}
+            )
             for iou in AP_IOUS:
                 key = f"ap{round(iou * 100)}"
                 entry[f"{key}_interval"] = interval95(draws[key]) if key in draws else None

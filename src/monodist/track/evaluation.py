@@ -40,8 +40,10 @@ class TrackingEvaluation:
         fps: float = 10.0,
         max_depth_m: float = 80.0,
         options: TrackingOptions | None = None,
+        classes: Sequence[str] = kitti.VEHICLES,
     ) -> None:
         self.groups = tuple(groups)
+        self.classes = tuple(classes)  # those evaluated: the vehicle group is made of them
         self.fps = fps
         self.max_depth_m = max_depth_m
         self.options = options or TrackingOptions()
@@ -77,7 +79,7 @@ class TrackingEvaluation:
         tid = out.data["track_id"]
         det_class = [kitti_class(n) for n in out.names]
         for group in self.groups:
-            members = group_members(group)
+            members = group_members(group, self.classes)
             gt = [i for i, o in enumerate(labelled) if o.type in members]
             hyp = [
                 j for j in range(len(out)) if tid[j] >= 0 and det_class[out.class_id[j]] in members
@@ -87,7 +89,7 @@ class TrackingEvaluation:
                 np.array([labelled[i].bbox for i in gt]).reshape(-1, 4),
                 [(seq, int(tid[j])) for j in hyp],
                 out.xyxy[hyp],
-                *_ignored(objects, group),
+                *_ignored(objects, group, self.classes),
             )
         smooth = out.data["depth_smooth_m"]
         closing = out.data["closing_speed_mps"]
@@ -120,18 +122,18 @@ class TrackingEvaluation:
         as in `add`."""
         seq = key.rsplit("/", 1)[0]
         for group in self.groups:
-            members = group_members(group)
+            members = group_members(group, self.classes)
             gt = [i for i, o in enumerate(labelled) if o.type in members]
             self.acc[group].update(
                 [(seq, track_ids[i]) for i in gt],
                 np.array([labelled[i].bbox for i in gt]).reshape(-1, 4),
                 [(seq, int(t)) for t in hyp_ids],
                 hyp_xyxy,
-                *_ignored(objects, group),
+                *_ignored(objects, group, self.classes),
             )
 
     def _select(self, group: str, table: list) -> np.ndarray:
-        members = group_members(group)
+        members = group_members(group, self.classes)
         rows = [r[1:] for r in table if r[0] in members]
         return np.array(rows, np.float64).reshape(-1, 3)
 
@@ -179,8 +181,10 @@ class TrackingEvaluation:
         }
 
 
-def _ignored(objects: Sequence[kitti.KittiObject], group: str) -> tuple[np.ndarray, np.ndarray]:
+def _ignored(
+    objects: Sequence[kitti.KittiObject], group: str, classes: Sequence[str]
+) -> tuple[np.ndarray, np.ndarray]:
     """(neighbouring-class label boxes, DontCare boxes) of a frame: what the group's AP ignores
     (`monodist.evaluate.ground_truth`), so tracks and boxes are excused alike."""
-    truth = ground_truth(objects, group)
+    truth = ground_truth(objects, group, classes)
     return truth.xyxy[truth.ignore], truth.ignore_regions

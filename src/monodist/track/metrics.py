@@ -155,7 +155,7 @@ class MotAccumulator:
         if ignore_boxes is not None and len(ignore_boxes):
             excused |= (box_iou(ignore_boxes, hyp_xyxy) >= self.iou_threshold).any(0)
         if ignore_regions is not None and len(ignore_regions):
-            excused |= (inside_fraction(hyp_xyxy, ignore_regions) >= REGION_OVERLAP).any(1)
+            excused |= (inside_fraction(hyp_xyxy, ignore_regions) > REGION_OVERLAP).any(1)
         return set(np.flatnonzero(alone & excused).tolist())
 
     def idf1(self) -> float:
