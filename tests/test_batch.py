@@ -197,6 +197,34 @@ def test_resume_skips_done_inputs_and_redoes_changed_ones(tmp_path: Path, model:
     assert latest["cam_a/seq"]["status"] == "skipped" and latest["cam_a/seq"]["frames"] == 3
 
 
+def test_an_image_folders_outputs_never_land_on_other_inputs(tmp_path: Path, model: Path) -> None:
+    # a dashcam card: frames in trip/, clips in trip/Events/ (its own outputs' events/ on a
+    # case-insensitive disk), frames at the root too (whose events.csv would be the run's index)
+    root = tmp_path / "archive"
+    image_folder(root / "trip", 3)
+    image_folder(root, 2)
+    shutil.copy(KITTI_CALIB, root / "calib.txt")
+    (root / "trip" / "Events").mkdir()
+    write_video(root / "trip" / "Events" / "clip.mp4", 3)
+    image_folder(root / "trip" / "_images", 2)  # even the redirect's name is taken
+    out = tmp_path / "out"
+    assert batch(root, "--out", out, "--model", model, "--workers", "2", "-q").exit_code == 0
+    assert sorted(outputs(out)) == [
+        "_images/detections.csv",
+        "trip/Events/clip.mp4/detections.csv",
+        "trip/_images/detections.csv",
+        "trip/_images_2/detections.csv",
+    ]
+    manifest = read_manifest(out)
+    assert manifest["."]["outputs"][0] == "_images/detections.csv"
+    assert manifest["trip"]["outputs"][0] == "trip/_images_2/detections.csv"
+    image_folder(root / "trip", 4)  # one more frame: trip is redone, the clip skipped
+    again = batch(root, "--out", out, "--model", model, "--workers", "1", "--resume", "-q")
+    assert again.exit_code == 0
+    assert read_manifest(out)["trip/Events/clip.mp4"]["status"] == "skipped"
+    assert (out / "trip" / "Events" / "clip.mp4" / "detections.csv").is_file()
+
+
 def test_resume_with_other_settings_is_refused(tmp_path: Path, model: Path) -> None:
     root = archive(tmp_path / "archive")
     out = tmp_path / "out"

@@ -93,6 +93,20 @@ def test_frames_without_boxes_get_an_empty_file(tmp_path: Path) -> None:
     assert (out / "labels" / "000846" / "000846.txt").read_text() == ""
 
 
+def test_images_of_one_stem_do_not_overwrite_each_others_file(tmp_path: Path) -> None:
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    shutil.copy(VAL / "image_2" / "000846.png", folder / "000846.png")
+    shutil.copy(VAL / "image_2" / "001206.png", folder / "000846.jpg")  # PNG bytes, .jpg name
+    out = tmp_path / "run"
+    result = cli("detect", folder, "--calib", VAL / "calib" / "000846.txt", "--save-labels",
+                 "kitti", "--no-frames", "--out", out, "-q")  # fmt: skip
+    assert result.exit_code == 0, result.output
+    files = sorted((out / "labels" / "frames").iterdir())
+    assert [p.name for p in files] == ["000846.txt", "000846_000001.txt"]
+    assert files[0].read_text() != files[1].read_text()
+
+
 @pytest.mark.parametrize(
     ("damage", "words"),
     [

@@ -245,6 +245,14 @@ def test_calibration_missing_for_a_later_frame_fails_that_source(
     summary = run([folder], detector, calibration, get_method("pinhole"), sinks(tmp_path / "r"))
     assert summary.frames == 1 and summary.exit_code == 1
     assert "000001.txt" in summary.failed[0].error
+    # with two frames in the model at once, the frames before the failing one are kept too
+    shutil.copy(KITTI_CALIB, calib_dir / "000001.txt")
+    shutil.copy(KITTI_PNG, folder / "000002.png")
+    out = tmp_path / "two"
+    calibration = CalibrationSource.from_options(calib_dir)
+    summary = run([folder], detector, calibration, get_method("pinhole"), sinks(out), streams=2)
+    assert summary.frames == 2 and "000002.txt" in summary.failed[0].error
+    assert sorted({r["frame"] for r in read_rows(out / "detections.csv")}) == ["0", "1"]
 
 
 def test_ctrl_c_keeps_finished_frames(

@@ -126,6 +126,40 @@ def test_video_frames_index_and_time(tmp_path: Path, kitti_small: np.ndarray) ->
     assert strided.output_fps == pytest.approx(10 / 3)
 
 
+def test_variable_rate_video_frames_keep_their_own_times(tmp_path: Path) -> None:
+    # a recording that paused (a phone's, a dashcam's that dropped frames): the header's
+    # average rate would put every frame after the first pause at the wrong time
+    from fractions import Fraction
+
+    import av
+
+    stamps_ms = [0, 100, 200, 300, 1300, 1400, 1500, 2500]
+    path = tmp_path / "vfr.mp4"
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=10)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
+        stream.time_base = Fraction(1, 1000)
+        for i, ms in enumerate(stamps_ms):
+            frame = av.VideoFrame.from_ndarray(np.full((48, 64, 3), i * 20, np.uint8), "bgr24")
+            frame.pts, frame.time_base = ms, Fraction(1, 1000)
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+    times = [f.time_s for f in open_source(path)]
+    np.testing.assert_allclose(times, np.array(stamps_ms) / 1000, atol=1e-6)
+    strided = [(f.index, f.time_s) for f in open_source(path, vid_stride=4)]
+    assert strided == [(0, 0.0), (4, pytest.approx(1.3))]
+
+
+def test_frame_clock_falls_back_to_the_header_rate_and_always_increases() -> None:
+    from monodist.io.sources import _FrameClock
+
+    clock = _FrameClock(fps=10.0)
+    stamps = [5.0, 5.1, float("nan"), 5.25, 5.25, 5.6]  # from 5 s; one missing, one repeated
+    times = [clock(i, t) for i, t in enumerate(stamps)]
+    assert times == pytest.approx([0.0, 0.1, 0.2, 0.25, 0.35, 0.6], abs=1e-9)
+    assert np.all(np.diff(times) > 0)
+
+
 def test_truncated_video_keeps_decoded_frames(
     tmp_path: Path, kitti_small: np.ndarray, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -434,29 +434,30 @@ def _detected(
 ) -> Iterator[tuple[_Prepared, Detections]]:
     """Each frame with its detections, in order, with `streams` frames in the model at once.
 
-    A Ctrl-C lets the frames in the model finish (one run's time) and hands them on, so that
-    every frame the model ran on still reaches the sinks, as with one stream.
+    A Ctrl-C, or a later frame that cannot be read or calibrated, lets the frames in the model
+    finish (one run's time) and hands them on before it is raised, so that every frame the model
+    ran on still reaches the sinks, as with one stream.
     """
     if streams == 1:
         yield from ((frame, _detect(frame, stages)) for frame in frames)
         return
     with ThreadPoolExecutor(streams, thread_name_prefix="monodist-model") as pool:
         pending: deque[tuple[_Prepared, Future[Detections]]] = deque()
-        interrupted = False
+        stopped: BaseException | None = None
         try:
             for frame in frames:
                 pending.append((frame, pool.submit(_detect, frame, stages)))
                 if len(pending) == streams:
                     yield pending[0][0], pending[0][1].result()
                     pending.popleft()
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, Exception) as e:  # not GeneratorExit: the consumer left
             wait([future for _, future in pending])
-            interrupted = True
-        while pending:
+            stopped = e
+        while pending:  # a frame the model failed on raises its own error here
             yield pending[0][0], pending[0][1].result()
             pending.popleft()
-    if interrupted:
-        raise KeyboardInterrupt
+    if stopped is not None:
+        raise stopped
 
 
 def _finish(

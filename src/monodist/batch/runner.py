@@ -89,13 +89,48 @@ def default_workers() -> int:
     return usable_cores()
 
 
-def _task(item: BatchInput, out: Path) -> InputTask:
-    out_dir = out if item.rel == "." else out / item.rel
+# What an input writes in its output folder (monodist.batch.task._publish), and the folder an
+# image folder's outputs move to where those names would land on other inputs' outputs.
+OWN_OUTPUTS = ("detections.csv", "annotated.mp4", "labels", "tracks", EVENTS_CSV, "events")
+REDIRECT = "_images"
+
+
+def output_folders(inputs: list[BatchInput]) -> dict[str, str]:
+    """rel -> its output folder relative to DIR ("" for DIR itself): the input's own path, so
+    the outputs mirror the archive, except for an image folder whose outputs would overwrite or
+    be overwritten by other inputs' (a subfolder named events, labels or tracks that is itself an
+    input; the archive root, whose events.csv would be the run's index): that one writes into
+    `<folder>/_images` (`_images_2`... if that too is an input's path).
+
+    Compared case-insensitively: on macOS and Windows `Events/` and `events/` are one folder.
+    """
+    rels = [i.rel.casefold() for i in inputs if i.rel != "."]
+
+    def holds_input(folder: str) -> bool:  # folder: relative to DIR, "/"-separated
+        return any(r == folder or r.startswith(folder + "/") for r in rels)
+
+    folders = {}
+    for item in inputs:
+        base = "" if item.rel == "." else item.rel
+        folders[item.rel] = base
+        if item.kind != "images":  # a video's folder is named after the file: nothing lies below
+            continue
+        prefix = f"{base}/" if base else ""
+        if item.rel == "." or any(holds_input(f"{prefix}{n}".casefold()) for n in OWN_OUTPUTS):
+            n, folder = 1, f"{prefix}{REDIRECT}"
+            while holds_input(folder.casefold()):
+                n += 1
+                folder = f"{prefix}{REDIRECT}_{n}"
+            folders[item.rel] = folder
+    return folders
+
+
+def _task(item: BatchInput, out: Path, folder: str) -> InputTask:
     calib = None if item.calib is None else str(item.calib)
-    return InputTask(item.rel, item.kind, str(item.path), calib, str(out_dir))
+    return InputTask(item.rel, item.kind, str(item.path), calib, str(out / folder))
 
 
-def _entry(item: BatchInput, result: InputResult, options: DetectOptions) -> dict:
+def _entry(item: BatchInput, result: InputResult, options: DetectOptions, folder: str) -> dict:
     try:
         size, mtime = item.fingerprint()
     except OSError:  # removed while the run went on: --resume will not take it as unchanged
@@ -103,7 +138,7 @@ def _entry(item: BatchInput, result: InputResult, options: DetectOptions) -> dic
     entry = {"path": printable(item.rel), "kind": item.kind, "size": size, "mtime": mtime}
     entry |= result.to_dict()
     del entry["rel"]
-    prefix = "" if item.rel == "." else f"{entry['path']}/"
+    prefix = f"{printable(folder)}/" if folder else ""
     entry["outputs"] = [prefix + name for name in result.outputs]
     entry["calib"] = None if item.calib is None else printable(item.calib)
     entry["model"] = options.model.name
@@ -167,6 +202,7 @@ def run_batch(config: BatchConfig) -> BatchSummary:
             "already holds a batch run (manifest.jsonl); use --resume or another --out", path=out
         )
     summary = BatchSummary(found)
+    folders = output_folders(found.inputs)
     by_rel: dict[str, dict] = {}
     todo: list[BatchInput] = []
     for item in found.inputs:
@@ -180,7 +216,7 @@ def run_batch(config: BatchConfig) -> BatchSummary:
         for entry in by_rel.values():
             manifest.append(entry)
         items = {item.rel: item for item in todo}
-        tasks = [_task(item, out) for item in todo]
+        tasks = [_task(item, out, folders[item.rel]) for item in todo]
         bar = _Bar(todo, config) if config.progress else None
         try:
             if config.engine == "ray":
@@ -190,7 +226,7 @@ def run_batch(config: BatchConfig) -> BatchSummary:
             else:
                 results = run_local(tasks, config.options, config.workers, bar and bar.event)
             for result in results:
-                entry = _entry(items[result.rel], result, config.options)
+                entry = _entry(items[result.rel], result, config.options, folders[result.rel])
                 manifest.append(entry)
                 by_rel[result.rel] = entry
                 if bar is not None:
@@ -203,23 +239,23 @@ def run_batch(config: BatchConfig) -> BatchSummary:
     summary.entries = [by_rel[i.rel] for i in found.inputs if i.rel in by_rel]
     write_summary(out, summary.entries)
     if config.options.events and config.options.tracking is not None:
-        write_index(out / EVENTS_CSV, _event_files(found.inputs, by_rel, out))
+        write_index(out / EVENTS_CSV, _event_files(found.inputs, by_rel, out, folders))
     summary.seconds = time.perf_counter() - start
     return summary
 
 
 def _event_files(
-    inputs: list[BatchInput], by_rel: dict[str, dict], out: Path
+    inputs: list[BatchInput], by_rel: dict[str, dict], out: Path, folders: dict[str, str]
 ) -> list[tuple[str, Path]]:
     """(output folder relative to out, its events.csv) of each input with events, in discovery
     order; a skipped input's are those of the run that did it."""
     files = []
     for item in inputs:
-        entry = by_rel.get(item.rel)
-        prefix = "" if item.rel == "." else printable(item.rel)
+        entry, folder = by_rel.get(item.rel), folders[item.rel]
+        prefix = printable(folder)
         name = f"{prefix}/{EVENTS_CSV}" if prefix else EVENTS_CSV
         if entry is not None and name in entry.get("outputs", []):
-            files.append((prefix, Path(_task(item, out).out_dir) / EVENTS_CSV))
+            files.append((prefix, out / folder / EVENTS_CSV))
     return files
 
 

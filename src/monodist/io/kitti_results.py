@@ -133,21 +133,29 @@ def result_files(folder: Path, keys: Sequence[str]) -> dict[str, Path]:
 
 class KittiLabelSink(Sink):
     """OUT/labels/<stem>/<name>.txt per frame: <name> is the image's stem for image files, the
-    frame number (6 digits) for video frames. A frame without boxes gets an empty file."""
+    frame number (6 digits) for video frames. A frame without boxes gets an empty file.
+
+    Two images of one source with the same stem (000001.png beside 000001.jpg, or a glob over
+    a/000001.png and b/000001.png) would write one file: the later gets <stem>_<frame number>."""
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self._dir: Path | None = None
         self._stem = ""
+        self._names: set[str] = set()  # the names this source has written
         self.written = 0
 
     def begin_source(self, source: FrameSource, stem: str) -> None:
         self._stem = stem
         self._dir = None
+        self._names = set()
 
     def write(self, result: FrameResult) -> None:
         frame = result.frame
         name = frame.path.stem if frame.path is not None else f"{frame.index:06d}"
+        if name in self._names:
+            name = f"{name}_{frame.index:06d}"
+        self._names.add(name)
         cy = None if result.intrinsics is None else result.intrinsics.cy
         text = "".join(obj.to_line() + "\n" for obj in to_result_objects(result.detections, cy))
         folder = self.root / self._stem

@@ -352,6 +352,8 @@ class VideoSource(FrameSource):
             raise MonodistError("no frame could be decoded: not a video, or a damaged one", path)
         fps = valid_fps(header_fps, fallback_fps, name)
         super().__init__(name, path.stem, fps, vid_stride, max_frames, max_pixels)
+        # a header whose rate cannot be right cannot be trusted for its frames' stamps either
+        self.stamped = fps == header_fps
         # Header frame count; None when the container does not say (<= 0 or not finite).
         self.header_frames = int(count) if math.isfinite(count) and count > 0 else None
 
@@ -359,12 +361,16 @@ class VideoSource(FrameSource):
         return None if self.header_frames is None else self._limit(self.header_frames)
 
     def __iter__(self) -> Iterator[Frame]:
+        import cv2
+
         self.frames_read = 0
         self.skipped = []
         self.cut_short = False
         cap = _open_capture(self.path)
         decoded = 0  # frames the decoder delivered, skipped ones included
         stopped_early = False
+        clock = _FrameClock(self.fps)
+        stamp = (lambda: cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0) if self.stamped else None
         try:
             while True:
                 if self.max_frames is not None and self.frames_read >= self.max_frames:
@@ -383,7 +389,8 @@ class VideoSource(FrameSource):
                     self._skip(f"{self.name} frame {index}", "cannot be decoded")
                     continue
                 self.frames_read += 1
-                yield Frame(to_bgr8(image), index, index / self.fps, None)
+                time_s = clock(index, stamp() if stamp else math.nan)
+                yield Frame(to_bgr8(image), index, time_s, None)
         finally:
             cap.release()
         if not stopped_early and self.header_frames is not None and decoded < self.header_frames:
@@ -394,6 +401,30 @@ class VideoSource(FrameSource):
                 self.name,
                 self.cut_reason,
             )
+
+
+class _FrameClock:
+    """A video frame's time from its own timestamp (seconds after the first frame's), so that
+    the tracker's time steps, closing speeds and warnings hold for variable-rate recordings (a
+    phone's, a dashcam's that drops frames) as for constant-rate ones, where the two agree.
+
+    A frame without a usable stamp (not finite, or not after the previous frame's) is timed by
+    the header's rate from the frame before, so times always increase."""
+
+    def __init__(self, fps: float) -> None:
+        self.fps = fps
+        self.origin: float | None = None  # the first frame's stamp
+        self.last_index, self.last_time = 0, -math.inf
+
+    def __call__(self, index: int, stamp_s: float) -> float:
+        if self.origin is None and math.isfinite(stamp_s):
+            self.origin = stamp_s
+        # to the microsecond: a stamp's float noise (300.00000000000006 ms) is no time step
+        time_s = round(stamp_s - self.origin, 6) if self.origin is not None else math.nan
+        if not time_s > self.last_time:  # NaN too
+            time_s = max(self.last_time, 0.0) + (index - self.last_index) / self.fps
+        self.last_index, self.last_time = index, time_s
+        return time_s
 
 
 def _open_capture(path: Path) -> cv2.VideoCapture:
