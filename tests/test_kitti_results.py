@@ -82,6 +82,13 @@ def test_eval_pred_of_saved_labels_equals_eval_model(tmp_path: Path) -> None:
         got, want = pred["distance"]["Car"]["all"][key], model["distance"]["Car"]["all"][key]
         assert got == pytest.approx(want, rel=1e-3, abs=1e-3), key
     assert pred["config"]["distance"] == "pred" and pred["config"]["pred"] == str(labels)
+    # result files need no pixels: the same figures from labels and calib files alone
+    bare = tmp_path / "no_images"
+    shutil.copytree(VAL, bare, ignore=shutil.ignore_patterns("image_2"))
+    bare_json = tmp_path / "bare.json"
+    result = cli("eval", "--data", bare, "--pred", labels, "--json", bare_json, "-q")
+    assert result.exit_code == 0, result.output
+    assert json.loads(bare_json.read_text())["detection"] == pred["detection"]
 
 
 def test_frames_without_boxes_get_an_empty_file(tmp_path: Path) -> None:

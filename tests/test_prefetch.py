@@ -64,6 +64,23 @@ def test_leaving_early_stops_the_reader() -> None:
     assert source.read < 20
 
 
+def test_leaving_early_closes_the_source_at_once() -> None:
+    # a video source releases its capture in a `finally`: it must run when the run stops, not
+    # whenever the generator is collected
+    closed = threading.Event()
+
+    def frames() -> Iterator[int]:
+        try:
+            yield from range(10_000)
+        finally:
+            closed.set()
+
+    source = frames()
+    with Prefetch(source, depth=2) as ahead:
+        next(iter(ahead))
+    assert closed.is_set()  # while `source` is still referenced here
+
+
 def test_ctrl_c_in_the_consumer_stops_the_reader() -> None:
     source = Counting(10_000, delay=0.001)
     with pytest.raises(KeyboardInterrupt), Prefetch(source) as ahead:

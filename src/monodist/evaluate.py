@@ -468,7 +468,9 @@ def evaluate(
     layout = kitti.find_layout(config.data)
     if config.pred_tracks is not None:
         return _evaluate_tracks(config, layout, start)
-    frames = kitti.labelled_frames(config.data, need_images=not config.gt_boxes)
+    # result files and labelled boxes need no pixels: labels and calib files are enough
+    need_images = not config.gt_boxes and config.pred is None
+    frames = kitti.labelled_frames(config.data, need_images=need_images)
     methods: dict[str, DistanceMethod] = {
         name: get_method(name, config.camera_height_m, config.distance_model)
         for name in available_methods()

@@ -434,9 +434,11 @@ def _detected(
 ) -> Iterator[tuple[_Prepared, Detections]]:
     """Each frame with its detections, in order, with `streams` frames in the model at once.
 
-    A Ctrl-C, or a later frame that cannot be read or calibrated, lets the frames in the model
-    finish (one run's time) and hands them on before it is raised, so that every frame the model
-    ran on still reaches the sinks, as with one stream.
+    A Ctrl-C here, or a later frame that cannot be read or calibrated, lets the frames in the
+    model finish (one run's time) and hands them on before it is raised, so that every frame the
+    model ran on still reaches the sinks, as with one stream. A Ctrl-C that lands in the
+    consumer instead (while it hands a frame to the sinks) ends the outputs at that frame: the
+    frames still in the model are dropped, so the outputs stay whole and in order, no gap.
     """
     if streams == 1:
         yield from ((frame, _detect(frame, stages)) for frame in frames)

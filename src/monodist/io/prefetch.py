@@ -50,13 +50,20 @@ class Prefetch(Generic[T]):
         return False
 
     def _read(self) -> None:
+        items = iter(self._items)
         try:
-            for item in self._items:
+            for item in items:
                 if not self._put(item):
                     return
             self._put(_END)
         except BaseException as error:  # handed to the consumer, raised there
             self._put(_Raised(error))
+        finally:
+            # stopped early: close the source's generator here, so its `finally` (a video's
+            # capture release) runs now, in this thread, not whenever it is collected
+            close = getattr(items, "close", None)
+            if close is not None:
+                close()
 
     def __enter__(self) -> Prefetch[T]:
         try:
