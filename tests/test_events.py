@@ -186,6 +186,31 @@ def test_a_short_gap_is_bridged_a_longer_one_closes(tmp_path: Path) -> None:
     assert names == ["clip_1_000000.jpg", "clip_1_000025.jpg", "clip_timeline.png"]
 
 
+@pytest.mark.parametrize("first", [1, 5, 6, 11])
+def test_a_gap_just_over_the_limit_splits_wherever_it_falls(tmp_path: Path, first: int) -> None:
+    # held at `first`, five frames without (0.6 s at 10 Hz), held again: two episodes, however
+    # k / 10 rounds (before, 0.5 + 0.6 merged while 0.6 + 0.6 split)
+    on = tracked([1], [1], [True], [20.0])
+    rows = run_frames(tmp_path, {first: on, first + 6: on, first + 11: on}, first + 12)
+    starts = [(int(r["start_frame"]), int(r["end_frame"])) for r in rows]
+    assert starts == [(first, first), (first + 6, first + 11)]  # 0.5 s off: bridged
+
+
+def test_held_frames_far_apart_stay_one_episode(tmp_path: Path) -> None:
+    # frames 0.9 s apart (--vid-stride, a stalled stream), the track warned in both: nothing
+    # was seen without the warning, so it is one episode
+    image = np.zeros((200, 800, 3), np.uint8)
+    on = tracked([1], [1], [True], [20.0])
+    source = FrameSource("clip.mp4", "clip", FPS)
+    with EventSink(tmp_path / "events.csv") as sink:
+        sink.begin_source(source, "clip")
+        for k, t in enumerate([0.0, 0.9, 1.8]):
+            sink.write(FrameResult(source, "clip", Frame(image, k, t, None), on))
+        sink.end_source()
+    rows = read_rows(tmp_path / "events.csv")
+    assert [(r["start_frame"], r["end_frame"]) for r in rows] == [("0", "2")]
+
+
 def test_near_in_path_vehicles_are_events_without_a_warning(tmp_path: Path) -> None:
     frame = tracked(
         track=[2, 3, -1, 4],

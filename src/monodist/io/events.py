@@ -49,6 +49,7 @@ from monodist.detections import Detections
 from monodist.errors import MonodistError, writing
 from monodist.io.sinks import FrameResult, Sink
 from monodist.names import printable
+from monodist.track.tracker import TIME_TOLERANCE_S
 from monodist.track.warning import LEVELS, WarningConfig
 
 if TYPE_CHECKING:
@@ -106,12 +107,13 @@ class Episode:
     worst_frame: int = -1
     thumb: np.ndarray | None = None  # the worst frame so far, downscaled
     thumb_box: Detections | None = None  # its box, in the thumbnail's pixels
+    lapsed: bool = False  # a frame has come since end_s in which it did not hold
 
     def extend(
         self, time_s: float, frame: int, level: int, ttc_s: float, depth_m: float, name: str
     ) -> tuple[int, float, float]:
         """Add one frame in which the episode holds; returns that frame's worst-key."""
-        self.end_s, self.end_frame = time_s, frame
+        self.end_s, self.end_frame, self.lapsed = time_s, frame, False
         self.level = max(self.level, level)
         if math.isfinite(ttc_s):
             self.min_ttc_s = min(self.min_ttc_s, ttc_s)
@@ -250,6 +252,7 @@ class EventSink(Sink):
         self.folder = self.path.parent / EVENTS_DIR if folder is None else Path(folder)
         self.warning = warning or WarningConfig()
         self.gap_s = float(gap_s)
+        self._gap = self.gap_s + TIME_TOLERANCE_S
         self.thumb_width = int(thumb_width)
         self.timelines = timelines
         self.thumb_ref = thumb_ref
@@ -290,11 +293,17 @@ class EventSink(Sink):
         ttc = dets.data["ttc_s"].astype(np.float64)
         with np.errstate(invalid="ignore"):
             near = in_path & (depth < self.warning.min_distance_m)
+        # Close first what has lapsed for longer than the gap, so that a frame past the gap
+        # opens a new episode instead of extending the old one. Only frames seen without a hold
+        # count as a lapse: two held frames far apart (--vid-stride, a stalled stream) stay one
+        # episode. The tolerance keeps float noise from deciding.
+        for episode in [e for e in self._open.values() if e.lapsed and t - e.end_s > self._gap]:
+            self._finish(episode)
         for i in np.flatnonzero((track >= 0) & ((level > 0) | near)):
             self._hold(result, int(i), t)
+        for episode in self._open.values():
+            episode.lapsed = episode.lapsed or episode.end_s < t
         self._timeline.add(t, depth[in_path], ttc[in_path], int(level.max(initial=0)))
-        for episode in [e for e in self._open.values() if t - e.end_s > self.gap_s]:
-            self._finish(episode)
 
     def end_source(self) -> None:
         episodes = sorted(self._open.values(), key=lambda e: (e.start_s, e.track_id))

@@ -44,6 +44,8 @@ from monodist.track.kalman import MIN_DEPTH_M, BoxKalman, DepthKalman, xyah_to_x
 _log = logging.getLogger(__name__)
 
 # Per-box fields the tracker adds to Detections.data (track_id first; NaN where not tracked).
+# times closer than this are one time: k / fps sums carry float noise (0.7 - 0.2 < 0.5)
+TIME_TOLERANCE_S = 1e-6
 TRACK_FIELDS = (
     "track_id",
     "depth_smooth_m",
@@ -263,7 +265,7 @@ class Tracker:
         closing = -f.v
         if (
             f.updates < cfg.min_depth_updates
-            or not f.last_time - f.first_time >= cfg.min_span_s  # NaN: not settled
+            or not f.last_time - f.first_time >= cfg.min_span_s - TIME_TOLERANCE_S  # NaN: no
             or closing < cfg.min_closing_mps
             or f.speed_std > cfg.max_speed_rel_std * closing
         ):
