@@ -9,10 +9,11 @@ warning (`caution` or `danger`, monodist.track.warning) or is in the ego path an
 `min_distance_m` (its smoothed depth; this also catches a near car pulling away, which does not
 warn). It closes when neither has held for more than `gap_s` (0.5 s) of the source's time, or
 when its source ends: a warning that flickers off for a frame or two of a 10-30 Hz video stays
-one episode, while two approaches a second apart are two. Its end is the last frame in which it
-held. Its `level` is the highest warning of the episode (`none` for a near vehicle that never
-warned). Its **worst frame** is the one with the highest level, then the lowest TTC, then the
-nearest depth.
+one episode, while two approaches a second apart are two (only frames seen without a hold
+count: two held frames far apart stay one episode). Its end is the last frame in which it held.
+Its `level` is the highest warning of the episode (`none` for a near vehicle that never warned).
+Its **worst frame** is the one with the highest level, then the lowest TTC, then the nearest
+depth.
 
 Layout (`EventSink(DIR / "events.csv")`):
   DIR/events.csv                                  one row per episode, as episodes end

@@ -12,7 +12,7 @@ Per frame (Zhang et al., ByteTrack, ECCV 2022):
 5. high-score boxes still left start tentative tracks; a tentative track is confirmed after
    `min_hits` consecutive hits (then it gets the next integer id, so ids count confirmed
    tracks), dropped at its first miss; a confirmed track is lost after a miss and removed after
-   `max_misses` frames without a box.
+   more than `max_misses` frames in a row without a box (it can still take a box after 30).
 
 Boxes only match boxes of the same class group (vehicle, person, two-wheeler), so a pedestrian
 walking past a car does not steal its track. Each matched box feeds the track's DepthKalman
@@ -242,7 +242,7 @@ class Tracker:
             # 90 % intervals of the filter's Gaussian state; the depth's lower end stops at the
             # filter's floor, like the state itself
             half = Z90 * math.sqrt(max(f.p00, 0.0))
-            near = max(f.z - half, MIN_DEPTH_M)
+            near = min(max(f.z - half, MIN_DEPTH_M), f.z)  # never above the depth itself
             closing = -f.v
             ttc = self._ttc(f)
             values = {
