@@ -2,12 +2,13 @@
 
 Validation (never trained on, `monodist.train.holdout`): every labelled KITTI object frame of the
 validation drives, as `OUT/val/object`, and tracking sequence 0002 (drive 0011) as
-`OUT/val/tracking`. Training: the other labelled object frames with their real labels, plus every
-still and a stride-sampled share of every clip in `shared/`, labelled by a teacher
-ensemble (`--teacher`; by default the three whose labels measured best, docs/pseudolabels.md; the
-shipped model's pool used four), minus any source from a validation drive. The pool is labelled
-in two processes (stills | clips + KITTI) into OUT/pseudo_stills and OUT/pseudo_clips, then
-viewed as one KITTI folder `OUT/train` of symlinks (`write_training_view`).
+`OUT/val/tracking`; `OUT/val/clean_object` holds those of the drives that no ancestor of the shipped
+model trained on either (`holdout.ANCESTOR_DRIVES` left out). Training: the other labelled object
+frames with their real labels, plus every still and a stride-sampled share of every clip in
+`shared/`, labelled by a teacher ensemble (`--teacher`; by default the three whose labels measured
+best, docs/pseudolabels.md; the shipped model's pool used four), minus any source from a validation
+drive. The pool is labelled in two processes (stills | clips + KITTI) into OUT/pseudo_stills and
+OUT/pseudo_clips, then viewed as one KITTI folder `OUT/train` of symlinks (`write_training_view`).
 `OUT/paste_positions.txt` holds the boxes of whole vehicles of the 3,755 labels-only KITTI frames
 (not of validation drives) as frame fractions, where copy-paste puts vehicle crops.
 
@@ -32,6 +33,7 @@ from monodist.camera import load_calib
 from monodist.kitti import IMAGE_SUFFIXES, kitti_frame_size, read_labels
 from monodist.train.data import WIDE_ASPECT
 from monodist.train.holdout import (
+    ANCESTOR_DRIVES,
     VAL_DRIVES,
     from_validation_drive,
     read_frame_drives,
@@ -132,6 +134,8 @@ def main() -> None:
     drives = read_frame_drives(kitti / "object/frame_to_drive.csv")
     train_ids, val_ids = split_by_drive(where, drives)
     link_object_frames(val_ids, where, args.out / "val/object")
+    clean_ids = [i for i in val_ids if drives[i] not in ANCESTOR_DRIVES]
+    link_object_frames(clean_ids, where, args.out / "val/clean_object")
     link_object_frames(train_ids, where, args.out / "kitti_train")
     tracking = kitti / "tracking/training"
     link(tracking / "image_02/0002", args.out / "val/tracking/image_02/0002")
@@ -144,7 +148,8 @@ def main() -> None:
     )
     link(tracking / "calib/0002.txt", args.out / "val/tracking/calib/0002.txt")
     val_drives = sorted({drives[i] for i in val_ids})
-    print(f"val: {len(val_ids)} object frames of {len(val_drives)} drives + sequence 0002")
+    print(f"val: {len(val_ids)} object frames of {len(val_drives)} drives + sequence 0002 "
+          f"({len(clean_ids)} in val/clean_object)")  # fmt: skip
     print(f"train: {len(train_ids)} labelled object frames of "
           f"{len({drives[i] for i in train_ids})} drives")  # fmt: skip
 

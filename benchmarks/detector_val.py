@@ -145,8 +145,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
         "--frames", default="val/object",
-        help="KITTI folder under --data to score (kitti_train: the labelled training frames, "
-        "figures to be shown only as training-frame figures)",
+        help="KITTI folder under --data to score (val/clean_object: the drives no ancestor of "
+        "the shipped model saw; kitti_train: the labelled training frames, figures to be shown "
+        "only as training-frame figures)",
     )  # fmt: skip
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()

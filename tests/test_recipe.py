@@ -17,7 +17,12 @@ from monodist.train.augment import (
     zoom_placement,
 )
 from monodist.train.data import BucketBatchSampler, KittiDataset
-from monodist.train.holdout import VAL_DRIVES, from_validation_drive, split_by_drive
+from monodist.train.holdout import (
+    ANCESTOR_DRIVES,
+    VAL_DRIVES,
+    from_validation_drive,
+    split_by_drive,
+)
 from monodist.train.pseudolabel import DONTCARE, FrameLabels, clip_stride, temporal_consistency
 from monodist.train.trainer import _as_group, read_paste_positions
 
@@ -32,6 +37,12 @@ def test_split_by_drive_keeps_whole_drives_out() -> None:
     assert {drives[i] for i in val} <= VAL_DRIVES
     with pytest.raises(MonodistError, match="no drive"):
         split_by_drive(["e"], drives)
+
+
+def test_the_first_defaults_drives_are_validation_drives() -> None:
+    # its 13 training frames include 5 validation frames of these drives (models/README.md):
+    # the clean validation view leaves them out, and they stay out of every training input
+    assert ANCESTOR_DRIVES < VAL_DRIVES and len(VAL_DRIVES - ANCESTOR_DRIVES) == 2
 
 
 def test_sources_of_validation_drives_are_recognised() -> None:

@@ -28,6 +28,14 @@ VAL_DRIVES: frozenset[str] = frozenset({
     "2011_09_26_drive_0101_sync",
     "2011_09_26_drive_0106_sync",
 })  # fmt: skip
+# Validation drives whose frames the first shipped default trained on (5 of the 13 frames of
+# object/training: 000001, 000004, 000007, 000009, 000011). Every model since descends from its
+# weights, so these drives' figures are not clean for them; the others' are (models/README.md).
+ANCESTOR_DRIVES: frozenset[str] = frozenset({
+    "2011_09_26_drive_0056_sync",
+    "2011_09_26_drive_0101_sync",
+    "2011_09_26_drive_0106_sync",
+})  # fmt: skip
 # Folders and clips known to come from a validation drive, matched against a source path.
 VAL_SOURCE_MARKERS: tuple[str, ...] = (
     "tracking/training/image_02/0002",  # raw drive 2011_09_26_drive_0011
