@@ -104,10 +104,14 @@ def output_folders(inputs: list[BatchInput]) -> dict[str, str]:
 
     Compared case-insensitively: on macOS and Windows `Events/` and `events/` are one folder.
     """
-    rels = [i.rel.casefold() for i in inputs if i.rel != "."]
+    # every input's path and each folder above it: the folders that hold an input
+    held = set()
+    for rel in (i.rel.casefold() for i in inputs if i.rel != "."):
+        parts = rel.split("/")
+        held.update("/".join(parts[:k]) for k in range(1, len(parts) + 1))
 
     def holds_input(folder: str) -> bool:  # folder: relative to DIR, "/"-separated
-        return any(r == folder or r.startswith(folder + "/") for r in rels)
+        return folder in held
 
     folders = {}
     for item in inputs:

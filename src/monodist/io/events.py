@@ -253,7 +253,6 @@ class EventSink(Sink):
         self.folder = self.path.parent / EVENTS_DIR if folder is None else Path(folder)
         self.warning = warning or WarningConfig()
         self.gap_s = float(gap_s)
-        self._gap = self.gap_s + TIME_TOLERANCE_S
         self.thumb_width = int(thumb_width)
         self.timelines = timelines
         self.thumb_ref = thumb_ref
@@ -298,7 +297,8 @@ class EventSink(Sink):
         # opens a new episode instead of extending the old one. Only frames seen without a hold
         # count as a lapse: two held frames far apart (--vid-stride, a stalled stream) stay one
         # episode. The tolerance keeps float noise from deciding.
-        for episode in [e for e in self._open.values() if e.lapsed and t - e.end_s > self._gap]:
+        gap = self.gap_s + TIME_TOLERANCE_S
+        for episode in [e for e in self._open.values() if e.lapsed and t - e.end_s > gap]:
             self._finish(episode)
         for i in np.flatnonzero((track >= 0) & ((level > 0) | near)):
             self._hold(result, int(i), t)

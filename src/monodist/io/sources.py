@@ -370,7 +370,6 @@ class VideoSource(FrameSource):
         decoded = 0  # frames the decoder delivered, skipped ones included
         stopped_early = False
         clock = _FrameClock(self.fps)
-        stamp = (lambda: cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0) if self.stamped else None
         try:
             while True:
                 if self.max_frames is not None and self.frames_read >= self.max_frames:
@@ -389,7 +388,8 @@ class VideoSource(FrameSource):
                     self._skip(f"{self.name} frame {index}", "cannot be decoded")
                     continue
                 self.frames_read += 1
-                time_s = clock(index, stamp() if stamp else math.nan)
+                stamp_s = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0 if self.stamped else math.nan
+                time_s = clock(index, stamp_s)
                 yield Frame(to_bgr8(image), index, time_s, None)
         finally:
             cap.release()

@@ -265,7 +265,8 @@ class Tracker:
         closing = -f.v
         if (
             f.updates < cfg.min_depth_updates
-            or not f.last_time - f.first_time >= cfg.min_span_s - TIME_TOLERANCE_S  # NaN: no
+            # NaN: not settled
+            or not f.last_time - f.first_time >= cfg.min_span_s - TIME_TOLERANCE_S
             or closing < cfg.min_closing_mps
             or f.speed_std > cfg.max_speed_rel_std * closing
         ):
